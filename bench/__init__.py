@@ -1,0 +1,1 @@
+"""Benchmarks behind `facecast bench ...`: they print JSON and never assert timings."""

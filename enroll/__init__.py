@@ -1,0 +1,1 @@
+"""Enrolment: avatar and gamer databases, person-specific models, ATMs, profile files."""

@@ -1,0 +1,1 @@
+"""Retargeting: key-expression selection and the appearance transformation matrix (paper sec. 5)."""

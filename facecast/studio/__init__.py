@@ -1,0 +1,1 @@
+"""The synthetic face studio: heads, expressions, avatars, camera rigs, scenes, datasets."""

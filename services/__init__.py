@@ -1,0 +1,1 @@
+"""The networked services: router, analyzer, renderer, demo."""

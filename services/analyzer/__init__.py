@@ -1,0 +1,1 @@
+"""The analyzer: frame sources, calibration, fit loop, publisher."""

@@ -1,0 +1,1 @@
+"""The renderer: subscriber, playout buffer, avatar drawing, outputs."""

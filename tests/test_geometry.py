@@ -1,0 +1,62 @@
+"""Rotations and pinhole cameras."""
+
+import numpy as np
+import pytest
+
+from facecast.errors import DataError
+from facecast.geometry import (
+    Camera,
+    euler_to_matrix,
+    euler_to_matrix_batch,
+    matrix_to_euler,
+)
+
+
+def test_batch_equals_single_and_inverts():
+    rng = np.random.default_rng(3)
+    angles = rng.uniform(-1.2, 1.2, (20, 3))
+    batch = euler_to_matrix_batch(angles)
+    for a, R in zip(angles, batch, strict=True):
+        assert np.allclose(R, euler_to_matrix(*a))
+        assert np.allclose(R @ R.T, np.eye(3))
+        assert np.allclose(matrix_to_euler(R), a)
+
+
+def test_sign_conventions():
+    nose = np.array([0.0, 0.0, 1.0])
+    assert (euler_to_matrix(0.3, 0, 0) @ nose)[1] < 0  # pitch tilts the face down
+    assert (euler_to_matrix(0, 0.3, 0) @ nose)[0] > 0  # yaw turns the face to +x
+    assert (euler_to_matrix(0, 0, 0.3) @ np.array([1.0, 0, 0]))[1] > 0  # roll: x towards up
+
+
+def test_look_at_projects_target_to_principal_point():
+    cam = Camera.look_at([0.3, 0.1, 0.6], [0.0, 0.0, 0.0], 500.0, 320, 240)
+    uv, z = cam.project(np.zeros((1, 3)))
+    assert np.allclose(uv[0], [159.5, 119.5])
+    assert np.isclose(z[0], np.linalg.norm([0.3, 0.1, 0.6]))
+    assert np.allclose(cam.center, [0.3, 0.1, 0.6])
+
+
+def test_frontal_camera_image_axes():
+    cam = Camera.look_at([0, 0, 0.7], [0, 0, 0], 500.0, 320, 240)
+    uv, _ = cam.project(np.array([[0.05, 0.05, 0.0]]))
+    assert uv[0, 0] > 159.5 and uv[0, 1] < 119.5  # +x is image right, +y is image up
+
+
+def test_dict_round_trip_and_bad_input():
+    cam = Camera.look_at([0, 0, 0.7], [0, 0, 0], 500.0, 320, 240, name="centre")
+    back = Camera.from_dict(cam.to_dict())
+    assert np.allclose(back.K, cam.K) and np.allclose(back.R, cam.R) and back.name == "centre"
+    with pytest.raises(DataError, match="K, R, t"):
+        Camera.from_dict({"K": [[1]]})
+    with pytest.raises(DataError, match="finite"):
+        Camera(K=np.full((3, 3), np.nan), R=np.eye(3), t=np.zeros(3), width=10, height=10)
+
+
+def test_with_size_scales_projection():
+    cam = Camera.look_at([0, 0, 0.7], [0, 0, 0], 500.0, 320, 240)
+    big = cam.with_size(640, 480)
+    p = np.array([[0.02, -0.03, 0.01]])
+    uv_small, _ = cam.project(p)
+    uv_big, _ = big.project(p)
+    assert np.allclose((uv_big + 0.5) / 2, uv_small + 0.5)
