@@ -1,1 +1,1 @@
-"""Wire messages, codec, quantisation, key expressions and limits. Depends on numpy and msgpack only."""
+"""Wire messages, codec, quantisation, key expressions, limits (numpy and msgpack only)."""
