@@ -1,0 +1,79 @@
+"""The analyzer's loop: capture -> track (person-specific MOAAM) -> Frame -> publish.
+
+The loop owns no I/O of its own: the source, the tracking step and the send function are passed
+in, so unit tests drive it with in-memory parts and the service wires zenoh and cameras.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .sources import Capture
+
+log = logging.getLogger("facecast.analyzer")
+
+
+@dataclass(frozen=True)
+class LoopStats:
+    """What one run of the loop did. fit_ms: per-frame fit times in milliseconds."""
+
+    frames: int
+    seconds: float
+    fit_ms: tuple[float, ...]
+    modes: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def fps(self) -> float:
+        return self.frames / self.seconds if self.seconds > 0 else 0.0
+
+    @property
+    def fit_ms_median(self) -> float:
+        return float(np.median(self.fit_ms)) if self.fit_ms else 0.0
+
+
+def run_loop(source: Iterable[Capture], step: Callable[[Capture, Any], Any],
+             send: Callable[[int, Capture, Any], None], stop: threading.Event | None = None,
+             max_frames: int | None = None, log_every_s: float = 2.0,
+             on_frame: Callable[[int, Capture, Any], None] | None = None) -> LoopStats:
+    """Run until the source ends, ``stop`` is set or ``max_frames`` were sent.
+
+    step(capture, previous_result) -> result (a FitResult: has ``mode``); send(seq, capture, result)
+    publishes it. The previous result seeds the next step (tracking); None means no prior.
+    """
+    start = time.monotonic()
+    last_log = start
+    fit_ms: list[float] = []
+    modes: Counter[str] = Counter()
+    prior = None
+    seq = 0
+    for capture in source:
+        if stop is not None and stop.is_set():
+            break
+        t0 = time.perf_counter()
+        result = step(capture, prior)
+        fit_ms.append((time.perf_counter() - t0) * 1000.0)
+        mode = str(getattr(result, "mode", "moaam"))
+        modes[mode] += 1
+        prior = None if mode == "lost" else result
+        send(seq, capture, result)
+        if on_frame is not None:
+            on_frame(seq, capture, result)
+        seq += 1
+        now = time.monotonic()
+        if now - last_log >= log_every_s:
+            recent = fit_ms[-50:]
+            log.info("%d frames, %.1f fps, fit %.1f ms median, modes %s", seq,
+                     seq / (now - start), float(np.median(recent)), dict(modes))
+            last_log = now
+        if max_frames is not None and seq >= max_frames:
+            break
+    return LoopStats(frames=seq, seconds=time.monotonic() - start, fit_ms=tuple(fit_ms),
+                     modes=dict(modes))
