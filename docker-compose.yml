@@ -18,14 +18,14 @@ services:
     volumes:
       - facecast-data:/data
     command: ["analyzer", "--connect", "tcp/router:7447", "--session", "lobby",
-              "--player", "gamer", "--synthetic", "--profile", "/data/profiles/gamer"]
+              "--player", "gamer", "--synthetic", "--profiles", "/data/profiles"]
     # Real webcams: pass the two cameras through and name them.
     # devices:
     #   - /dev/video0:/dev/video0
     #   - /dev/video2:/dev/video2
     # command: ["analyzer", "--connect", "tcp/router:7447", "--session", "lobby",
     #           "--player", "gamer", "--cameras", "0,2", "--rig", "/data/rig.json",
-    #           "--profile", "/data/profiles/gamer"]
+    #           "--profiles", "/data/profiles"]
 
   renderer:
     build:

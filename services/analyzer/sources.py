@@ -19,7 +19,7 @@ from facecast.errors import CameraError, DataError, UsageError
 
 @dataclass(frozen=True, eq=False)
 class Capture:
-    """One synchronised capture. images: one (h, w, 3) uint8 BGR image per camera;
+    """One synchronised capture. images: one (h, w, 3) uint8 RGB image per camera;
     capture_time: seconds on the analyzer's clock (time.time()); truth: ground truth when known."""
 
     images: tuple[np.ndarray, ...]
@@ -81,7 +81,7 @@ class WebcamSource:
                 ok, img = cap.retrieve()
                 if not ok or img is None:
                     raise CameraError(f"camera {i} stopped returning frames (unplugged or busy?)")
-                images.append(img)
+                images.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
             yield Capture(images=tuple(images), capture_time=t, index=n)
             n += 1
 
@@ -126,7 +126,7 @@ class VideoFileSource:
                 ok, img = cap.read()
                 if not ok:
                     return
-                images.append(img)
+                images.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
             if self.realtime_fps:
                 delay = start + n / self.realtime_fps - time.monotonic()
                 if delay > 0:

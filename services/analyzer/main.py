@@ -1,0 +1,178 @@
+"""`facecast analyzer`: the analyzer service's command line."""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import threading
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from facecast.errors import UsageError
+
+from .loop import run_loop
+from .sources import Capture, VideoFileSource, WebcamSource, parse_camera_indices
+
+log = logging.getLogger("facecast.analyzer")
+
+
+def draw_landmarks(image: np.ndarray, landmarks: np.ndarray, visible: np.ndarray | None,
+                   color=(60, 255, 90)) -> np.ndarray:
+    """A copy of ``image`` (RGB) with the 68 landmarks drawn (hidden ones in orange)."""
+    out = np.ascontiguousarray(image).copy()
+    for i, (x, y) in enumerate(np.asarray(landmarks)):
+        if not (np.isfinite(x) and np.isfinite(y)):
+            continue
+        c = color if visible is None or visible[i] else (255, 150, 40)
+        cv2.circle(out, (int(round(x)), int(round(y))), 1, c, -1, cv2.LINE_AA)
+    return out
+
+
+class Recorder:
+    """Writes what the analyzer saw and fitted: ``views.mp4`` (each camera with the fitted
+    landmarks) and ``analyzer.jsonl`` (one line per frame, with the ground truth when known)."""
+
+    def __init__(self, folder: Path, fps: float):
+        folder.mkdir(parents=True, exist_ok=True)
+        self.folder = folder
+        self.fps = fps
+        self._video = None
+        self._log = (folder / "analyzer.jsonl").open("w", encoding="utf-8")
+
+    def __call__(self, seq: int, capture: Capture, result) -> None:
+        tiles = [draw_landmarks(im, result.landmarks[k], result.visible[k])
+                 for k, im in enumerate(capture.images)]
+        row = cv2.cvtColor(np.hstack(tiles), cv2.COLOR_RGB2BGR)
+        if self._video is None:
+            path = self.folder / "views.mp4"
+            self._video = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps,
+                                          (row.shape[1], row.shape[0]))
+        self._video.write(row)
+        entry = {"seq": seq, "capture_time": capture.capture_time, "mode": result.mode,
+                 "region": result.region, "cameras_used": list(result.cameras_used),
+                 "error": float(result.error), "seconds": float(result.seconds),
+                 "warps": int(result.warps), "C": np.asarray(result.C).tolist(),
+                 "P": np.asarray(result.P).tolist(),
+                 "landmarks": np.asarray(result.landmarks).tolist()}
+        for k, v in capture.truth.items():
+            entry["truth_" + k] = np.asarray(v).tolist()
+        self._log.write(json.dumps(entry) + "\n")
+        self._log.flush()
+
+    def close(self) -> None:
+        if self._video is not None:
+            self._video.release()
+        self._log.close()
+
+
+def analyzer(parser):
+    parser.add_argument("--connect", action="append", default=[],
+                        help="router endpoint, like tcp/127.0.0.1:7447 (repeatable)")
+    parser.add_argument("--session", default="lobby", help="session to join")
+    parser.add_argument("--player", required=True, help="this player's id (letters, digits, _ -)")
+    parser.add_argument("--profiles", type=Path, default=None,
+                        help="profiles folder (default: $FACECAST_PROFILES or the user data dir)")
+    src = parser.add_mutually_exclusive_group(required=True)
+    src.add_argument("--cameras", help="two webcam indices, like 0,2 (needs --rig)")
+    src.add_argument("--videos", help="two video files, comma separated (needs --rig)")
+    src.add_argument("--synthetic", action="store_true",
+                     help="the studio's synthetic gamer performing a scripted sequence")
+    parser.add_argument("--rig", type=Path, default=None, help="rig file from `facecast calibrate`")
+    parser.add_argument("--frames", type=int, default=None, help="stop after this many frames")
+    parser.add_argument("--fps", type=float, default=25.0, help="synthetic/video frame rate")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic performance")
+    parser.add_argument("--record", type=Path, default=None,
+                        help="write views.mp4 (fitted landmarks) and analyzer.jsonl here")
+    parser.add_argument("--stats", type=Path, default=None, help="write final stats JSON here")
+    parser.add_argument("--user", default=None, help="zenoh user (secured routers)")
+    parser.add_argument("--password", default=None, help="zenoh password")
+
+    def run(args) -> int:
+        from enroll.profile import default_profiles_dir, load_profile
+        from protocol.keys import validate_id
+        from protocol.limits import ProtocolError
+        from services.transport import ZenohBus, zenoh_config
+
+        from .service import AnalyzerService
+
+        try:
+            validate_id(args.player, "player")
+            validate_id(args.session, "session")
+        except ProtocolError as exc:
+            raise UsageError(exc.detail) from None
+        if args.frames is not None and args.frames < 1:
+            raise UsageError("--frames must be at least 1")
+        profile = load_profile(args.profiles or default_profiles_dir(), args.player)
+        rng = np.random.default_rng(args.seed)
+        source, cameras = _source(args, rng)
+        stop = threading.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+        conf = zenoh_config(connect=args.connect or ["tcp/127.0.0.1:7447"], mode="client",
+                            user=args.user, password=args.password, connect_timeout=None)
+        recorder = Recorder(args.record, args.fps) if args.record else None
+        try:
+            with source, ZenohBus.open(conf) as bus:
+                service = AnalyzerService(bus, args.session, args.player, profile, cameras, rng)
+                print(f"analyzer: player {args.player!r} in session {args.session!r}, "
+                      f"{len(cameras)} cameras, {service.model.n_params} appearance parameters, "
+                      f"{len(encode_size(service))} bytes per frame", flush=True)
+                stats = run_loop(source, service.step, service.send, stop=stop,
+                                 max_frames=args.frames, on_frame=recorder)
+                summary = {"frames": stats.frames, "fps": stats.fps,
+                           "fit_ms_median": stats.fit_ms_median, "modes": stats.modes,
+                           "bytes_sent": service.bytes_sent,
+                           "bytes_per_frame": service.bytes_sent / max(service.frames_sent, 1)}
+                service.close()
+        finally:
+            if recorder is not None:
+                recorder.close()
+        print(f"analyzer done: {stats.frames} frames at {stats.fps:.1f} fps, fit "
+              f"{stats.fit_ms_median:.1f} ms median, {summary['bytes_per_frame']:.0f} bytes/frame",
+              flush=True)
+        if args.stats is not None:
+            args.stats.write_text(json.dumps(summary, indent=2))
+        return 0
+
+    return run
+
+
+def encode_size(service) -> bytes:
+    """One encoded neutral Frame (to report the payload size at start-up)."""
+    from protocol.codec import encode_frame
+    from protocol.messages import Frame
+
+    frame = Frame(seq=0, capture_time=0.0, pose=np.zeros(6),
+                  appearance=np.zeros(service.ranges.n_appearance), fit_error=0.0)
+    return encode_frame(frame, service.ranges)
+
+
+def _source(args, rng):
+    from facecast.studio.rig import load_rig
+
+    if args.synthetic:
+        from enroll.enrolment import stereo_cameras, synthetic_gamer
+
+        from .synthetic import SyntheticGamerSource, default_script
+
+        cameras = load_rig(args.rig).cameras if args.rig else stereo_cameras()
+        head, style = synthetic_gamer(0)
+        n = args.frames or int(10 * args.fps)
+        script = default_script(n, np.random.default_rng([args.seed, 1]), fps=args.fps)
+        return SyntheticGamerSource(head, script, cameras, rng, style=style, realtime=True), cameras
+    if args.rig is None:
+        raise UsageError("real cameras need their calibration: pass --rig rig.json "
+                         "(made by `facecast calibrate`)")
+    cameras = load_rig(args.rig).cameras
+    if args.cameras:
+        indices = parse_camera_indices(args.cameras)
+        if len(indices) != len(cameras):
+            raise UsageError(f"--cameras names {len(indices)} cameras, the rig has {len(cameras)}")
+        return WebcamSource(indices, cameras[0].width, cameras[0].height), cameras
+    paths = [Path(p) for p in args.videos.split(",")]
+    if len(paths) != len(cameras):
+        raise UsageError(f"--videos names {len(paths)} files, the rig has {len(cameras)} cameras")
+    return VideoFileSource(paths, realtime_fps=args.fps), cameras

@@ -1,0 +1,98 @@
+"""The analyzer service over a bus: presence token, profile queryable, tracked Frames.
+
+Only appearance + pose vectors leave the gamer's machine: each Frame is a few dozen bytes.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from protocol.codec import encode_frame, encode_profile
+from protocol.keys import frame_key, online_key, profile_key
+from protocol.messages import Frame
+
+from .sources import Capture
+
+log = logging.getLogger("facecast.analyzer")
+
+
+def frame_mode(result, camera_names: tuple[str, ...], lost: bool) -> str:
+    """The wire mode of a fit: "moaam" on several cameras, "soaam-<side>" on one of a pair."""
+    if lost:
+        return "lost"
+    used = tuple(getattr(result, "cameras_used", range(len(camera_names))))
+    if len(camera_names) == 1:
+        return "soaam"
+    if len(used) >= 2:
+        return "moaam"
+    name = camera_names[used[0]] if used else ""
+    return "soaam-right" if name == "right" else "soaam-left"
+
+
+@dataclass(frozen=True)
+class TrackerSettings:
+    """lost_error: a mean objective above this publishes the frame as "lost"."""
+
+    lost_error: float = 0.75
+    mode: str = "moaam"
+
+
+class AnalyzerService:
+    """Tracks one player with the person-specific model and publishes Frames.
+
+    profile: an enroll PlayerProfile (its gamer model is the person-specific AAM); cameras: the
+    calibrated rig cameras in the order of the source's images.
+    """
+
+    def __init__(self, bus, session: str, player: str, profile, cameras, rng: np.random.Generator,
+                 settings: TrackerSettings = TrackerSettings(), track_settings=None):
+        from facecast.fit.objective import KernelTables
+        from facecast.fit.tracker import TrackSettings
+
+        self.bus = bus
+        self.session = session
+        self.player = player
+        self.profile = profile
+        self.model = profile.gamer_model
+        self.cameras = tuple(cameras)
+        self.names = tuple(c.name for c in self.cameras)
+        self.rng = rng
+        self.settings = settings
+        self.track_settings = track_settings or TrackSettings(lost_error=settings.lost_error)
+        self.tables = KernelTables.from_model(self.model)
+        self.wire_profile = profile.to_wire()
+        self.ranges = self.wire_profile.ranges
+        self._frame_key = frame_key(session, player)
+        self._served = bus.serve(profile_key(session, player), encode_profile(self.wire_profile))
+        self._token = bus.declare_token(online_key(session, player))
+        self.bytes_sent = 0
+        self.frames_sent = 0
+
+    def step(self, capture: Capture, prior):
+        from facecast.fit.tracker import track_frame
+
+        gray = [cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) if im.ndim == 3 else im for im in capture.images]
+        return track_frame(self.model, gray, self.cameras, prior, rng=self.rng,
+                           settings=self.track_settings, mode=self.settings.mode, tables=self.tables)
+
+    def frame(self, seq: int, capture: Capture, result) -> Frame:
+        lost = not np.isfinite(result.error) or result.error > self.settings.lost_error
+        return Frame(seq=seq % 2**32, capture_time=capture.capture_time,
+                     pose=np.asarray(result.P, dtype=np.float64),
+                     appearance=np.asarray(result.C, dtype=np.float64),
+                     fit_error=float(result.error) if np.isfinite(result.error) else 1e9,
+                     mode=frame_mode(result, self.names, lost))
+
+    def send(self, seq: int, capture: Capture, result) -> None:
+        payload = encode_frame(self.frame(seq, capture, result), self.ranges)
+        self.bus.put(self._frame_key, payload)
+        self.bytes_sent += len(payload)
+        self.frames_sent += 1
+
+    def close(self) -> None:
+        self._token.close()
+        self._served.close()

@@ -1,0 +1,110 @@
+"""The studio's synthetic gamer performing a scripted sequence in front of the stereo rig.
+
+Every capture carries its ground truth (the intended and the performed action units, the head
+pose, the 2D landmarks per camera), so tests and the demo can score the whole chain.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from facecast.geometry import Camera, euler_to_matrix
+
+from .sources import Capture
+
+
+@dataclass(frozen=True)
+class Script:
+    """The performance. weights: (n_frames, n_aus) intended action units; yaw_deg, pitch_deg:
+    amplitudes of a slow head sway (sinusoids of ``period_s``); fps: the nominal frame rate."""
+
+    weights: np.ndarray
+    yaw_deg: float = 20.0
+    pitch_deg: float = 5.0
+    period_s: float = 6.0
+    fps: float = 25.0
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.weights.shape[0])
+
+    def pose(self, i: int) -> tuple[float, float, float]:
+        t = i / self.fps
+        w = 2 * np.pi / self.period_s
+        return (np.radians(self.pitch_deg) * np.sin(0.5 * w * t),
+                np.radians(self.yaw_deg) * np.sin(w * t), 0.0)
+
+
+def default_script(n_frames: int, rng: np.random.Generator, fps: float = 25.0,
+                   yaw_deg: float = 20.0) -> Script:
+    """Free play: a seeded expression trajectory with a slow head sway."""
+    from facecast.studio.expressions import expression_trajectory
+
+    return Script(weights=expression_trajectory(n_frames, rng, fps=fps), yaw_deg=yaw_deg, fps=fps)
+
+
+class SyntheticGamerSource:
+    """Renders ``head`` performing ``script`` through ``cameras``.
+
+    style: an enroll GamerStyle (how this gamer imitates), or None to perform the weights as they
+    are; realtime: pace the frames at the script's fps (as a webcam would) instead of as fast as
+    rendering goes.
+    """
+
+    def __init__(self, head, script: Script, cameras: Sequence[Camera], rng: np.random.Generator,
+                 style=None, realtime: bool = False, noise_sigma: float = 1.0):
+        from enroll.database import STUDIO_LIGHT
+        from enroll.gamer import PIVOT_BEHIND_FACE_M
+        from facecast.studio.scene import Scene
+
+        self.head = head
+        self.script = script
+        self.cameras = tuple(cameras)
+        self.rng = rng
+        self.style = style
+        self.realtime = realtime
+        self.scene = Scene(light=STUDIO_LIGHT, noise_sigma=noise_sigma)
+        n_aus = script.weights.shape[1]
+        self._pivot = (np.asarray(head.landmarks(np.zeros(n_aus))).mean(axis=0)
+                       - [0.0, 0.0, PIVOT_BEHIND_FACE_M])
+
+    def capture(self, i: int) -> Capture:
+        from enroll.gamer import imitate
+        from facecast.studio.scene import render_view
+
+        intended = self.script.weights[i]
+        performed = intended if self.style is None else imitate(self.style, intended, self.rng)
+        pitch, yaw, roll = self.script.pose(i)
+        R = euler_to_matrix(pitch, yaw, roll)
+        t = -R @ self._pivot
+        mesh = self.head.mesh(performed)
+        views = [render_view(self.head, performed, R, t, cam, self.scene, self.rng, mesh=mesh)
+                 for cam in self.cameras]
+        truth = {"intended": np.asarray(intended), "performed": np.asarray(performed),
+                 "pose": np.array([pitch, yaw, roll]),
+                 "landmarks2d": np.stack([v.landmarks2d for v in views]),
+                 "visibility": np.stack([v.visibility for v in views])}
+        return Capture(images=tuple(v.image for v in views), capture_time=time.time(), index=i,
+                       truth=truth)
+
+    def __iter__(self) -> Iterator[Capture]:
+        start = time.monotonic()
+        for i in range(self.script.n_frames):
+            if self.realtime:
+                delay = start + i / self.script.fps - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+            yield self.capture(i)
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self) -> SyntheticGamerSource:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

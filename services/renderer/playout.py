@@ -1,0 +1,239 @@
+"""Per-player playout buffer: turns Frames arriving with loss, jitter, reordering and duplicates
+into a smooth (pose, C_G) at any render time. Pure logic: every time is passed in.
+
+The renderer draws each player ``delay`` seconds behind the newest frames so that it can
+interpolate between the two frames around the render time. When frames stop, it extrapolates
+linearly for at most ``max_extrapolation`` seconds, then fades the appearance to neutral
+(C_G -> 0, the mean face) over ``fade`` seconds. Times inside the buffer are on the sender's
+clock; the offset to the receiver's clock is the smallest (arrival - capture) seen recently, i.e.
+the clock offset plus the fastest one-way delay.
+"""
+
+from __future__ import annotations
+
+import bisect
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocol.messages import Frame
+
+STATES = ("held", "interpolated", "extrapolated", "stale")
+OUTCOMES = ("accepted", "duplicate", "old", "stale", "lost", "disordered", "restart")
+
+
+@dataclass(frozen=True)
+class PlayoutConfig:
+    """delay: render this far (s) behind the newest frame; max_extrapolation: longest (s) to
+    extrapolate past the newest frame; fade: seconds from full appearance to neutral after that;
+    staleness: a frame older (s) than the render time minus this is dropped on arrival;
+    capacity: frames kept per player; offset_window: frames over which the clock offset is taken."""
+
+    delay: float = 0.06
+    max_extrapolation: float = 0.15
+    fade: float = 0.5
+    staleness: float = 1.0
+    capacity: int = 64
+    offset_window: int = 120
+
+    def __post_init__(self) -> None:
+        if min(self.delay, self.max_extrapolation, self.staleness) < 0 or self.fade <= 0:
+            raise ValueError("playout times must be >= 0 (fade > 0)")
+        if self.capacity < 2 or self.offset_window < 1:
+            raise ValueError("playout capacity must be >= 2 and offset_window >= 1")
+
+
+@dataclass(frozen=True, eq=False)
+class Shown:
+    """What to draw for one player. pose: (6,) float64; appearance: C_G (m,) float64 already faded
+    by ``weight`` (1 = as fitted, 0 = neutral); state: one of STATES; seq: newest frame used;
+    render_time: on the sender's clock; age: render_time minus the newest frame's capture time."""
+
+    pose: np.ndarray
+    appearance: np.ndarray
+    state: str
+    weight: float
+    seq: int
+    render_time: float
+    age: float
+
+
+def interpolate(a: Frame, b: Frame, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """Linear interpolation of pose (6,) and C_G (m,) between frames a and b at time t."""
+    span = b.capture_time - a.capture_time
+    u = 0.0 if span <= 0 else (t - a.capture_time) / span
+    return a.pose + u * (b.pose - a.pose), a.appearance + u * (b.appearance - a.appearance)
+
+
+def fade_weight(past_newest: float, max_extrapolation: float, fade: float) -> float:
+    """1 while ``past_newest`` (s since the newest frame) <= max_extrapolation, then linearly to 0."""
+    return float(np.clip(1.0 - (past_newest - max_extrapolation) / fade, 0.0, 1.0))
+
+
+def render(frames: Sequence[Frame], t: float, config: PlayoutConfig) -> Shown | None:
+    """The pose and C_G to show at sender time ``t`` from ``frames`` sorted by capture time;
+    None when there are no frames."""
+    if not frames:
+        return None
+    newest = frames[-1]
+    age = t - newest.capture_time
+    if t <= frames[0].capture_time:
+        first = frames[0]
+        return Shown(first.pose, first.appearance, "held", 1.0, first.seq, t, age)
+    if age <= 0:
+        times = [f.capture_time for f in frames]
+        i = bisect.bisect_right(times, t)
+        a, b = frames[i - 1], frames[min(i, len(frames) - 1)]
+        pose, app = interpolate(a, b, t)
+        return Shown(pose, app, "interpolated", 1.0, b.seq, t, age)
+    horizon = min(age, config.max_extrapolation)
+    if len(frames) >= 2:
+        pose, app = interpolate(frames[-2], newest, newest.capture_time + horizon)
+        state = "extrapolated"
+    else:
+        pose, app = newest.pose, newest.appearance
+        state = "held"
+    weight = fade_weight(age, config.max_extrapolation, config.fade)
+    if weight < 1.0:
+        state = "stale"
+    return Shown(pose, app * weight, state, weight, newest.seq, t, age)
+
+
+class PlayerBuffer:
+    """The frames of one player between arrival and display."""
+
+    def __init__(self, config: PlayoutConfig = PlayoutConfig()) -> None:
+        self.config = config
+        self._frames: list[Frame] = []          # sorted by seq (and so by capture time)
+        self._floor = -1                         # newest seq already played past and dropped
+        self._newest_time = -np.inf
+        self._max_seq = -1
+        self._seen: deque[int] = deque(maxlen=4 * config.capacity)
+        self._seen_set: set[int] = set()
+        self._delays: deque[float] = deque(maxlen=config.offset_window)
+        self.counts: dict[str, int] = dict.fromkeys(OUTCOMES + STATES, 0)
+
+    @property
+    def offset(self) -> float | None:
+        """Estimated receiver clock minus sender clock (s), None before the first frame."""
+        return min(self._delays) if self._delays else None
+
+    def render_time(self, now: float) -> float | None:
+        """Sender-clock time to show at receiver time ``now``."""
+        offset = self.offset
+        return None if offset is None else now - offset - self.config.delay
+
+    def _remember(self, seq: int) -> None:
+        if len(self._seen) == self._seen.maxlen:
+            self._seen_set.discard(self._seen[0])
+        self._seen.append(seq)
+        self._seen_set.add(seq)
+
+    def _reset(self) -> None:
+        self._frames.clear()
+        self._floor = -1
+        self._seen.clear()
+        self._seen_set.clear()
+        self._delays.clear()
+        self._newest_time = -np.inf
+        self._max_seq = -1
+
+    def push(self, frame: Frame, arrival: float) -> str:
+        """Take one frame that arrived at receiver time ``arrival``; returns its outcome (OUTCOMES)."""
+        outcome = self._push(frame, arrival)
+        self.counts[outcome] += 1
+        return outcome
+
+    def _push(self, frame: Frame, arrival: float) -> str:
+        newer = frame.capture_time > self._newest_time
+        if frame.seq < self._max_seq and newer:
+            # a lower seq with a newer capture time: the sender restarted its count
+            self._reset()
+            self.counts["restart"] += 1
+        elif frame.seq in self._seen_set:
+            return "duplicate"
+        elif frame.seq <= self._floor:
+            return "old"
+        self._max_seq = max(self._max_seq, frame.seq)
+        self._remember(frame.seq)
+        self._delays.append(arrival - frame.capture_time)
+        t = self.render_time(arrival)
+        if t is not None and frame.capture_time < t - self.config.staleness:
+            return "stale"
+        if frame.mode == "lost":
+            self._newest_time = max(self._newest_time, frame.capture_time)
+            return "lost"
+        seqs = [f.seq for f in self._frames]
+        i = bisect.bisect_left(seqs, frame.seq)
+        before = self._frames[i - 1].capture_time if i > 0 else -np.inf
+        after = self._frames[i].capture_time if i < len(self._frames) else np.inf
+        if not before < frame.capture_time < after:
+            return "disordered"
+        self._frames.insert(i, frame)
+        self._newest_time = max(self._newest_time, frame.capture_time)
+        while len(self._frames) > self.config.capacity:
+            self._floor = max(self._floor, self._frames.pop(0).seq)
+        return "accepted"
+
+    def sample(self, now: float) -> Shown | None:
+        """What to draw at receiver time ``now``; None before any usable frame."""
+        t = self.render_time(now)
+        if t is None or not self._frames:
+            return None
+        # frames wholly behind the render time are no longer needed: keep the last one at or before t
+        times = [f.capture_time for f in self._frames]
+        keep_from = max(bisect.bisect_right(times, t) - 1, 0)
+        if keep_from > 0 and len(self._frames) - keep_from < 2:
+            keep_from = max(len(self._frames) - 2, 0)  # keep two for extrapolation
+        for dropped in self._frames[:keep_from]:
+            self._floor = max(self._floor, dropped.seq)
+        del self._frames[:keep_from]
+        shown = render(self._frames, t, self.config)
+        if shown is not None:
+            self.counts[shown.state] += 1
+        return shown
+
+
+class Playout:
+    """The playout buffers of every player in a session."""
+
+    def __init__(self, config: PlayoutConfig = PlayoutConfig()) -> None:
+        self.config = config
+        self._players: dict[str, PlayerBuffer] = {}
+        self.despawned = 0
+
+    @property
+    def players(self) -> list[str]:
+        return sorted(self._players)
+
+    def push(self, player: str, frame: Frame, arrival: float) -> str:
+        buffer = self._players.get(player)
+        if buffer is None:
+            buffer = self._players[player] = PlayerBuffer(self.config)
+        return buffer.push(frame, arrival)
+
+    def sample(self, now: float) -> dict[str, Shown]:
+        """player -> what to draw at receiver time ``now`` (players with nothing to show left out)."""
+        shown = {}
+        for player, buffer in self._players.items():
+            s = buffer.sample(now)
+            if s is not None:
+                shown[player] = s
+        return shown
+
+    def despawn(self, player: str) -> bool:
+        """Forget a player (its liveliness token went); True if it was there."""
+        if self._players.pop(player, None) is None:
+            return False
+        self.despawned += 1
+        return True
+
+    def counts(self) -> dict[str, int]:
+        """Outcome and state counters summed over the players present."""
+        total = dict.fromkeys(OUTCOMES + STATES, 0)
+        for buffer in self._players.values():
+            for k, v in buffer.counts.items():
+                total[k] += v
+        return total

@@ -1,0 +1,96 @@
+"""``facecast router``: a zenoh router made of a Python session opened in router mode.
+
+It routes frames, queries and liveliness between clients and peers, and enforces whatever
+``access_control`` and ``transport/auth`` a configuration file sets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import threading
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import zenoh
+
+from facecast.errors import DataError, UsageError
+
+from .access import add_secure_arguments, secure_router_file
+from .transport import open_session, zenoh_config
+
+log = logging.getLogger("facecast.router")
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+
+
+def router_config(listen: Sequence[str] = (DEFAULT_LISTEN,), config_file: Path | None = None) -> zenoh.Config:
+    """Router-mode configuration listening on ``listen``, on top of ``config_file`` if given
+    (a zenoh JSON5 configuration; its own listen endpoints are used when ``listen`` is empty)."""
+    base = None
+    if config_file is not None:
+        if not Path(config_file).is_file():
+            raise DataError(f"router configuration {config_file} does not exist; give the path "
+                            "of a zenoh JSON5 configuration file")
+        try:
+            base = zenoh.Config.from_file(str(config_file))
+        except zenoh.ZError as exc:
+            raise DataError(f"cannot read router configuration {config_file}: {exc}") from None
+        if not listen:
+            listen = _endpoints(base.get_json("listen/endpoints"))
+    return zenoh_config(listen=list(listen) or [DEFAULT_LISTEN], mode="router", base=base)
+
+
+def _endpoints(configured: object) -> list[str]:
+    value = json.loads(configured) if isinstance(configured, str) else configured
+    if isinstance(value, dict):
+        value = value.get("router", [])
+    return [str(v) for v in value or []]
+
+
+def listen_endpoints(config: zenoh.Config) -> list[str]:
+    return _endpoints(config.get_json("listen/endpoints"))
+
+
+def run_router(config: zenoh.Config, stop: threading.Event,
+               on_ready: Callable[[list[str]], None] | None = None) -> None:
+    """Run a router on ``config`` until ``stop`` is set. ``on_ready`` gets the endpoints it listens
+    on once the session is open. Raises NetworkError if it cannot listen (port busy, ...)."""
+    with open_session(config) as session:
+        endpoints = listen_endpoints(config)
+        log.info("zenoh router %s listening on %s", session.zid(), ", ".join(endpoints))
+        if on_ready is not None:
+            on_ready(endpoints)
+        while not stop.wait(0.2):
+            pass
+
+
+def router(parser: argparse.ArgumentParser):
+    parser.add_argument("--config", type=Path, default=None,
+                        help="zenoh JSON5 configuration (access control, authentication, ...)")
+    parser.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                        help=f"endpoint to listen on, repeatable (default {DEFAULT_LISTEN}, "
+                             "or the configuration file's)")
+    add_secure_arguments(parser)
+
+    def run(args: argparse.Namespace) -> int:
+        if args.secure:
+            if args.config is not None:
+                raise UsageError("give either --secure (it writes its own configuration) or --config")
+            args.config = secure_router_file(args)
+        listen = args.listen if args.listen else ([] if args.config else [DEFAULT_LISTEN])
+        config = router_config(listen, args.config)
+        stop = threading.Event()
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, lambda *_: stop.set())
+
+        def ready(endpoints: list[str]) -> None:
+            print(f"facecast router listening on {' '.join(endpoints)}", flush=True)
+
+        run_router(config, stop, ready)
+        print("facecast router stopped", flush=True)
+        return 0
+
+    return run

@@ -1,0 +1,76 @@
+"""End to end over a real router on loopback: synthetic gamer -> analyzer process -> renderer
+process -> avatar frames, with C_A equal to the ATM of the analyzer's C_G within quantisation."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from e2e_helpers import facecast_process, stop_process, wait_for
+
+pytestmark = pytest.mark.e2e
+
+
+def _read_jsonl(path):
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _closest_on_segment(x, a, b):
+    d = b - a
+    u = 0.0 if not d.any() else float(np.clip((x - a) @ d / (d @ d), 0.0, 1.0))
+    return a + u * d
+
+
+def test_synthetic_gamer_streams_to_a_renderer(tmp_path, router_endpoint, enrolled):
+    avatars_dir, profiles_dir, profile = enrolled
+    out = tmp_path / "out"
+    renderer = facecast_process(
+        "renderer", "--connect", router_endpoint, "--session", "s1", "--avatars-dir",
+        str(avatars_dir), "--out", str(out), "--frame-log", str(tmp_path / "drawn.jsonl"),
+        "--stats", str(tmp_path / "renderer.json"), "--idle-exit", "3", "--duration", "240",
+        "--size", "320x240")
+    analyzer = facecast_process(
+        "analyzer", "--connect", router_endpoint, "--session", "s1", "--player", "gamer1",
+        "--profiles", str(profiles_dir), "--synthetic", "--frames", "16", "--fps", "10",
+        "--record", str(tmp_path / "rec"), "--stats", str(tmp_path / "analyzer.json"))
+    try:
+        a_out, a_err = analyzer.communicate(timeout=300)
+        assert analyzer.returncode == 0, a_err
+        r_done = wait_for(lambda: renderer.poll() is not None, timeout=60)
+        assert r_done, "the renderer did not stop after the player left"
+        r_out, r_err = renderer.communicate(timeout=10)
+        assert renderer.returncode == 0, r_err
+    finally:
+        for proc in (analyzer, renderer):
+            if proc.poll() is None:
+                stop_process(proc)
+
+    fitted = {e["seq"]: np.array(e["C"]) for e in _read_jsonl(tmp_path / "rec" / "analyzer.jsonl")}
+    assert sorted(fitted) == list(range(16))
+    drawn = _read_jsonl(tmp_path / "drawn.jsonl")
+    assert len(drawn) >= 5, r_err
+    A0 = profile.to_wire().atm("cartoon")
+    ranges = profile.ranges.appearance
+    tol = float(np.max(ranges.hi - ranges.lo) / 255.0) + 1e-9  # one 8-bit step at the widest
+    checked = 0
+    for d in drawn:
+        assert d["player"] == "gamer1" and d["avatar"] == "cartoon"
+        c_g = np.array(d["appearance"])
+        np.testing.assert_allclose(np.array(d["c_avatar"]), A0 @ c_g, atol=1e-9)
+        seq = d["seq"]
+        if d["state"] in ("held", "interpolated") and seq in fitted and seq - 1 in fitted:
+            lo, hi = profile.ranges.appearance.lo, profile.ranges.appearance.hi
+            a = np.clip(fitted[seq - 1], lo, hi)
+            b = np.clip(fitted[seq], lo, hi)
+            assert np.max(np.abs(c_g - _closest_on_segment(c_g, a, b))) <= tol
+            checked += 1
+    assert checked >= 3
+    stats = json.loads((tmp_path / "renderer.json").read_text())
+    assert stats["counts"]["joined"] == 1 and stats["counts"]["left"] == 1
+    assert stats["rejected"] == {}
+    assert (out / "gamer1.mp4").stat().st_size > 1000
+    summary = json.loads((tmp_path / "analyzer.json").read_text())
+    assert summary["frames"] == 16 and summary["bytes_per_frame"] <= 64

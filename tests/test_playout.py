@@ -1,0 +1,165 @@
+"""Playout buffer: hand-made frame sequences with loss, reordering, duplicates, stalls, restarts."""
+
+import numpy as np
+import pytest
+
+from protocol.messages import Frame
+from services.renderer.playout import PlayerBuffer, Playout, PlayoutConfig, fade_weight, interpolate
+
+DT = 0.02          # 50 Hz sender
+OFFSET = 100.0     # receiver clock minus sender clock
+LATENCY = 0.005    # one-way delay
+CFG = PlayoutConfig(delay=0.05, max_extrapolation=0.1, fade=0.2, staleness=0.5)
+
+
+def frame(seq, t=None, mode="moaam"):
+    """Pose and C_G are linear in time, so the exact value at any time is known."""
+    t = seq * DT if t is None else t
+    return Frame(seq=seq, capture_time=t, pose=np.array([t, -t, 0, 2 * t, 0, 1]),
+                 appearance=np.array([t, 1 + t, -3 * t]), fit_error=0.1, mode=mode)
+
+
+def truth(t):
+    return np.array([t, -t, 0, 2 * t, 0, 1]), np.array([t, 1 + t, -3 * t])
+
+
+def feed(buffer, seqs, jitter=None):
+    outcomes = []
+    for i, s in enumerate(seqs):
+        extra = 0.0 if jitter is None else jitter[i]
+        outcomes.append(buffer.push(frame(s), s * DT + OFFSET + LATENCY + extra))
+    return outcomes
+
+
+def test_interpolation_between_frames_is_exact_for_linear_motion():
+    buffer = PlayerBuffer(CFG)
+    feed(buffer, range(10))
+    assert buffer.offset == pytest.approx(OFFSET + LATENCY)
+    for now in np.linspace(0.12, 0.2, 9) + OFFSET:
+        shown = buffer.sample(now)
+        t = now - OFFSET - LATENCY - CFG.delay
+        assert shown.state == "interpolated" and shown.weight == 1.0
+        assert shown.render_time == pytest.approx(t)
+        assert np.allclose(shown.pose, truth(t)[0]) and np.allclose(shown.appearance, truth(t)[1])
+    assert buffer.counts["interpolated"] == 9 and buffer.counts["accepted"] == 10
+
+
+def test_loss_is_bridged_by_interpolation():
+    buffer = PlayerBuffer(CFG)
+    feed(buffer, [0, 1, 2, 6, 7, 8, 9, 10])  # 3, 4, 5 lost
+    now = 0.09 + OFFSET + LATENCY + CFG.delay  # render time 0.09, inside the gap
+    shown = buffer.sample(now)
+    assert shown.state == "interpolated"
+    assert np.allclose(shown.appearance, truth(0.09)[1])
+
+
+def test_reordered_frames_are_inserted_and_duplicates_and_old_dropped():
+    buffer = PlayerBuffer(CFG)
+    outcomes = feed(buffer, [0, 3, 2, 4, 4, 6, 5, 3])  # 1 is late
+    assert outcomes == ["accepted", "accepted", "accepted", "accepted", "duplicate", "accepted",
+                        "accepted", "duplicate"]
+    shown = buffer.sample(0.09 + OFFSET + LATENCY + CFG.delay)  # between 4 and 5, reordered ones
+    assert shown.state == "interpolated" and np.allclose(shown.appearance, truth(0.09)[1])
+    assert feed(buffer, [1, 2]) == ["old", "duplicate"]  # 1 comes after its time was played past
+    counts = buffer.counts
+    assert (counts["accepted"], counts["duplicate"], counts["old"]) == (6, 3, 1)
+
+
+def test_late_frames_beyond_staleness_are_dropped():
+    buffer = PlayerBuffer(CFG)
+    feed(buffer, range(5))
+    # seq 5 arrives 0.7 s late: older than render time - staleness
+    assert buffer.push(frame(5), 5 * DT + OFFSET + LATENCY + 0.7) == "stale"
+    assert feed(buffer, [6]) == ["accepted"]
+
+
+def test_extrapolation_is_linear_and_bounded_then_fades_to_neutral():
+    buffer = PlayerBuffer(CFG)
+    feed(buffer, range(10))  # newest capture 0.18
+    base = OFFSET + LATENCY + CFG.delay
+    shown = buffer.sample(0.18 + 0.05 + base)
+    assert shown.state == "extrapolated" and shown.weight == 1.0
+    assert np.allclose(shown.appearance, truth(0.23)[1])  # linear motion is extrapolated exactly
+    capped = buffer.sample(0.18 + 0.1 + base)
+    assert capped.state == "extrapolated" and np.allclose(capped.pose, truth(0.28)[0])
+    fading = buffer.sample(0.18 + 0.2 + base)  # halfway through the fade
+    assert fading.state == "stale" and fading.weight == pytest.approx(0.5)
+    assert np.allclose(fading.pose, truth(0.28)[0])  # the pose holds where extrapolation stopped
+    assert np.allclose(fading.appearance, 0.5 * truth(0.28)[1])
+    gone = buffer.sample(0.18 + 1.0 + base)
+    assert gone.state == "stale" and gone.weight == 0.0 and np.allclose(gone.appearance, 0)
+    # the stream comes back: interpolation again
+    feed(buffer, range(60, 70))
+    back = buffer.sample(1.3 + base)
+    assert back.state == "interpolated" and np.allclose(back.appearance, truth(1.3)[1])
+    assert buffer.counts["extrapolated"] == 2 and buffer.counts["stale"] == 2
+
+
+def test_jitter_against_a_plain_reference():
+    """Under random jitter, every shown value equals the truth (motion is linear) whenever the
+    state is interpolated or extrapolated, and the offset estimate is the fastest path."""
+    rng = np.random.default_rng(0)
+    buffer = PlayerBuffer(CFG)
+    seqs = np.arange(200)
+    jitter = rng.exponential(0.01, seqs.size)
+    arrivals = seqs * DT + OFFSET + LATENCY + jitter
+    order = np.argsort(arrivals, kind="stable")  # jitter reorders some frames
+    shown_states = []
+    k = 0
+    for now in np.arange(arrivals.min(), arrivals.max() + 0.01, 0.007):
+        while k < order.size and arrivals[order[k]] <= now:
+            buffer.push(frame(int(seqs[order[k]])), float(arrivals[order[k]]))
+            k += 1
+        shown = buffer.sample(now)
+        if shown is None:
+            continue
+        shown_states.append(shown.state)
+        if shown.state in ("interpolated", "extrapolated"):
+            assert np.allclose(shown.appearance, truth(shown.render_time)[1], atol=1e-9)
+    assert buffer.offset == pytest.approx(OFFSET + LATENCY + jitter.min())
+    assert shown_states.count("interpolated") > 0.9 * len(shown_states)
+    assert buffer.counts["accepted"] == 200
+
+
+def test_lost_mode_frames_are_not_shown_and_lead_to_fade():
+    buffer = PlayerBuffer(CFG)
+    feed(buffer, range(5))
+    for s in range(5, 40):
+        assert buffer.push(frame(s, mode="lost"), s * DT + OFFSET + LATENCY) == "lost"
+    shown = buffer.sample(39 * DT + OFFSET + LATENCY + CFG.delay)
+    assert shown.state == "stale" and shown.weight == 0.0 and shown.seq == 4
+
+
+def test_sender_restart_resets_the_buffer():
+    buffer = PlayerBuffer(CFG)
+    feed(buffer, range(100, 110))
+    restarted = frame(0, t=110 * DT + 0.5)
+    assert buffer.push(restarted, restarted.capture_time + OFFSET + LATENCY) == "accepted"
+    assert buffer.counts["restart"] == 1
+    assert buffer.push(frame(1, t=restarted.capture_time + DT),
+                       restarted.capture_time + DT + OFFSET + LATENCY) == "accepted"
+
+
+def test_playout_per_player_and_despawn():
+    playout = Playout(CFG)
+    for s in range(10):
+        playout.push("alice", frame(s), s * DT + OFFSET + LATENCY)
+        playout.push("bob", frame(s), s * DT + OFFSET + LATENCY + 0.003)
+    shown = playout.sample(0.15 + OFFSET)
+    assert set(shown) == {"alice", "bob"}
+    assert np.allclose(shown["alice"].appearance, truth(shown["alice"].render_time)[1])
+    assert playout.counts()["accepted"] == 20
+    assert playout.despawn("bob") and not playout.despawn("bob")
+    assert playout.players == ["alice"] and set(playout.sample(0.16 + OFFSET)) == {"alice"}
+
+
+def test_helpers_and_config():
+    a, b = frame(0), frame(1)
+    pose, app = interpolate(a, b, DT / 4)
+    assert np.allclose(app, truth(DT / 4)[1])
+    assert fade_weight(0.05, 0.1, 0.2) == 1.0 and fade_weight(0.4, 0.1, 0.2) == 0.0
+    assert PlayerBuffer(CFG).sample(0.0) is None
+    with pytest.raises(ValueError):
+        PlayoutConfig(fade=0)
+    with pytest.raises(ValueError):
+        PlayoutConfig(capacity=1)
