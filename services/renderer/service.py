@@ -18,7 +18,7 @@ import numpy as np
 
 from protocol.codec import RejectCounter, decode_frame, decode_profile
 from protocol.keys import parse_key, pattern, profile_key
-from protocol.limits import ProtocolError
+from protocol.limits import FRAME_MAX_BYTES, ProtocolError
 from protocol.messages import Profile
 
 from .draw import AvatarDrawer, retarget
@@ -83,7 +83,8 @@ class RendererService:
         self.players: dict[str, _Player] = {}
         self.counts: dict[str, int] = {"frames": 0, "no_profile": 0, "no_avatar": 0,
                                        "joined": 0, "left": 0, "drawn": 0}
-        self._frames = bus.subscribe(pattern(config.session, "frame", config.player), capacity=4096)
+        self._frames = bus.subscribe(pattern(config.session, "frame", config.player), capacity=4096,
+                                     max_payload=FRAME_MAX_BYTES)
         self._presence = bus.watch(pattern(config.session, "online", config.player))
 
     # --- players -------------------------------------------------------------------------------

@@ -1,0 +1,198 @@
+"""`facecast bench stream`: bytes per frame, capture -> rendered latency and sustained fps for K
+players through one router on loopback.
+
+Players run in a separate process (as on separate machines), each with its own zenoh session,
+liveliness token and profile queryable, publishing Frames at the camera rate. One renderer
+process-side service draws every player's avatar. Fitting is not part of this measurement
+(`facecast bench fit` measures it); the players replay seeded appearance vectors.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from facecast.errors import UsageError
+
+N_APPEARANCE = 24
+
+
+@dataclass(frozen=True, eq=False)
+class StudioAvatar:
+    """A studio avatar driven directly by its action units (C_A = AU weights): a linear vertex
+    map exact for the avatar's blendshape rig, enough to exercise the renderer's drawing path."""
+
+    name: str
+    vertex_map: object
+    faces: np.ndarray
+    uv: np.ndarray
+    texture: np.ndarray
+
+    def mesh(self, c_avatar):
+        from facecast.mesh import Mesh
+
+        v = self.vertex_map.vertices(np.clip(c_avatar, 0.0, 1.0))
+        return Mesh(vertices=v, faces=self.faces, uv=self.uv, texture=self.texture)
+
+
+def studio_avatar(name: str = "cartoon") -> StudioAvatar:
+    from enroll.avatar import VertexMap
+    from facecast.studio.avatars import make_avatar
+
+    head = make_avatar(name)
+    n_aus = head.au_deltas.shape[0]
+    W = np.vstack([np.zeros(n_aus), np.eye(n_aus)])
+    V = np.stack([head.vertices(w) for w in W])
+    return StudioAvatar(name, VertexMap.build(W, V), head.faces, head.uv, head.texture)
+
+
+def bench_profile(player: str, n_aus: int, rng: np.random.Generator):
+    from protocol.messages import Profile
+    from protocol.quantize import Ranges
+
+    ranges = Ranges.build([-0.8, -1.6, -0.8, -0.2, -0.2, 0.5], [0.8, 1.6, 0.8, 0.2, 0.2, 2.0],
+                          -3 * np.ones(N_APPEARANCE), 3 * np.ones(N_APPEARANCE))
+    A0 = rng.normal(0.0, 0.1, (n_aus, N_APPEARANCE))
+    return Profile(player=player, avatar_ids=("cartoon",), atms=(A0,), ranges=ranges)
+
+
+def _players_main(endpoint: str, session: str, k: int, n_aus: int, rate: float, seconds: float,
+                  ready, go, seed: int) -> None:
+    """Child process: k players publishing for ``seconds`` at ``rate`` Hz."""
+    from protocol.codec import encode_frame, encode_profile
+    from protocol.keys import frame_key, online_key, profile_key
+    from protocol.messages import Frame
+    from services.transport import ZenohBus, zenoh_config
+
+    rng = np.random.default_rng(seed)
+    conf = zenoh_config(connect=[endpoint], mode="client", connect_timeout=10.0)
+    buses = [ZenohBus.open(conf) for _ in range(k)]
+    opened = [b.__enter__() for b in buses]
+    players = []
+    for i, bus in enumerate(opened):
+        name = f"p{i:02d}"
+        profile = bench_profile(name, n_aus, np.random.default_rng([seed, i]))
+        bus.serve(profile_key(session, name), encode_profile(profile))
+        bus.declare_token(online_key(session, name))
+        players.append((name, bus, profile.ranges))
+    ready.set()
+    go.wait(30)
+    start = time.monotonic()
+    n = 0
+    c = np.zeros((k, N_APPEARANCE))
+    while time.monotonic() - start < seconds:
+        c = 0.9 * c + 0.3 * rng.normal(size=c.shape)
+        for j, (name, bus, ranges) in enumerate(players):
+            frame = Frame(seq=n, capture_time=time.time(), pose=np.zeros(6) + [0, 0, 0, 0, 0, 1],
+                          appearance=np.clip(c[j], -3, 3), fit_error=0.1)
+            bus.put(frame_key(session, name), encode_frame(frame, ranges))
+        n += 1
+        delay = start + n / rate - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+    time.sleep(0.3)
+    for b in buses:
+        b.__exit__(None, None, None)
+
+
+def run_one(k: int, seconds: float, rate: float, size: tuple[int, int], seed: int) -> dict:
+    import socket
+
+    from protocol.codec import encode_frame
+    from protocol.messages import Frame
+    from services.renderer.draw import AvatarDrawer
+    from services.renderer.playout import PlayoutConfig
+    from services.renderer.service import RendererConfig, RendererService
+    from services.router import router_config, run_router
+    from services.transport import ZenohBus, zenoh_config
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    stop_router = threading.Event()
+    up = threading.Event()
+    router = threading.Thread(target=run_router, args=(router_config([endpoint]), stop_router,
+                                                      lambda _e: up.set()), daemon=True)
+    router.start()
+    if not up.wait(20):
+        raise UsageError("the benchmark's router did not start")
+    avatar = studio_avatar()
+    n_aus = avatar.vertex_map.n_params
+    ctx = mp.get_context("spawn")
+    ready, go = ctx.Event(), ctx.Event()
+    child = ctx.Process(target=_players_main, args=(endpoint, "bench", k, n_aus, rate, seconds,
+                                                    ready, go, seed), daemon=True)
+    child.start()
+    latencies, drawn_per_player = [], {}
+    first_seen: set[tuple[str, int]] = set()
+    try:
+        if not ready.wait(60):
+            raise UsageError("the benchmark's players did not start")
+        conf = zenoh_config(connect=[endpoint], mode="client", connect_timeout=10.0)
+        with ZenohBus.open(conf) as bus:
+            service = RendererService(bus, RendererConfig(session="bench", playout=PlayoutConfig(
+                delay=0.0, max_extrapolation=0.1)), {"cartoon": avatar}, AvatarDrawer(*size))
+            go.set()
+            start = time.monotonic()
+            while time.monotonic() - start < seconds + 0.5:
+                for d in service.step():
+                    drawn_per_player[d.player] = drawn_per_player.get(d.player, 0) + 1
+                    if (d.player, d.seq) not in first_seen:
+                        first_seen.add((d.player, d.seq))
+                        latencies.append(d.drawn_at - d.capture_time)
+                time.sleep(0.001)
+            stats = service.stats()
+            service.close()
+    finally:
+        child.join(30)
+        if child.is_alive():
+            child.kill()
+        stop_router.set()
+        router.join(10)
+    profile = bench_profile("p00", n_aus, np.random.default_rng(0))
+    payload = encode_frame(Frame(seq=123456, capture_time=time.time(), pose=np.zeros(6),
+                                 appearance=np.zeros(N_APPEARANCE), fit_error=0.5), profile.ranges)
+    lat = np.array(latencies) * 1000.0
+    fps = [n / seconds for n in drawn_per_player.values()]
+    return {"players": k, "bytes_per_frame": len(payload),
+            "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
+            "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
+            "fps_per_player_median": float(np.median(fps)) if fps else 0.0,
+            "fps_total": float(sum(fps)), "players_drawn": len(drawn_per_player),
+            "frames_received": stats["counts"]["frames"], "rejected": stats["rejected"]}
+
+
+def stream(parser):
+    parser.add_argument("--json", type=Path, default=None, help="write the figures here too")
+    parser.add_argument("--players", default="1,4,16", help="player counts, comma separated")
+    parser.add_argument("--seconds", type=float, default=5.0, help="seconds per player count")
+    parser.add_argument("--rate", type=float, default=25.0, help="frames per second per player")
+    parser.add_argument("--size", default="800x600", help="avatar image size WxH")
+    parser.add_argument("--seed", type=int, default=0)
+
+    def run(args) -> int:
+        try:
+            counts = [int(x) for x in args.players.split(",")]
+            size = tuple(int(x) for x in args.size.lower().split("x"))
+        except ValueError:
+            raise UsageError("--players takes counts like 1,4,16 and --size WxH like 800x600") from None
+        if any(c < 1 or c > 64 for c in counts) or args.seconds <= 0 or args.rate <= 0:
+            raise UsageError("player counts must be 1..64, --seconds and --rate positive")
+        results = {"renderer_size": list(size), "rate_hz": args.rate, "by_players": {}}
+        for k in counts:
+            results["by_players"][str(k)] = run_one(k, args.seconds, args.rate, size, args.seed)
+            print(f"{k} player(s): {json.dumps(results['by_players'][str(k)])}", flush=True)
+        text = json.dumps(results, indent=2)
+        print(text)
+        if args.json is not None:
+            args.json.write_text(text)
+        return 0
+
+    return run
