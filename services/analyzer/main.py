@@ -32,25 +32,31 @@ def draw_landmarks(image: np.ndarray, landmarks: np.ndarray, visible: np.ndarray
 
 
 class Recorder:
-    """Writes what the analyzer saw and fitted: ``views.mp4`` (each camera with the fitted
-    landmarks) and ``analyzer.jsonl`` (one line per frame, with the ground truth when known)."""
+    """Writes what the analyzer saw and fitted: ``raw.mp4`` (the cameras side by side),
+    ``views.mp4`` (the same with the fitted landmarks) and ``analyzer.jsonl`` (one line per
+    frame, with the ground truth when known). Video frame i is the frame of seq i."""
 
     def __init__(self, folder: Path, fps: float):
         folder.mkdir(parents=True, exist_ok=True)
         self.folder = folder
         self.fps = fps
-        self._video = None
+        self._videos: dict[str, cv2.VideoWriter] = {}
         self._log = (folder / "analyzer.jsonl").open("w", encoding="utf-8")
+
+    def _write(self, name: str, rgb: np.ndarray) -> None:
+        video = self._videos.get(name)
+        if video is None:
+            video = cv2.VideoWriter(str(self.folder / f"{name}.mp4"),
+                                    cv2.VideoWriter_fourcc(*"mp4v"), self.fps,
+                                    (rgb.shape[1], rgb.shape[0]))
+            self._videos[name] = video
+        video.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
 
     def __call__(self, seq: int, capture: Capture, result) -> None:
         tiles = [draw_landmarks(im, result.landmarks[k], result.visible[k])
                  for k, im in enumerate(capture.images)]
-        row = cv2.cvtColor(np.hstack(tiles), cv2.COLOR_RGB2BGR)
-        if self._video is None:
-            path = self.folder / "views.mp4"
-            self._video = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps,
-                                          (row.shape[1], row.shape[0]))
-        self._video.write(row)
+        self._write("raw", np.hstack(capture.images))
+        self._write("views", np.hstack(tiles))
         entry = {"seq": seq, "capture_time": capture.capture_time, "mode": result.mode,
                  "region": result.region, "cameras_used": list(result.cameras_used),
                  "error": float(result.error), "seconds": float(result.seconds),
@@ -63,8 +69,8 @@ class Recorder:
         self._log.flush()
 
     def close(self) -> None:
-        if self._video is not None:
-            self._video.release()
+        for video in self._videos.values():
+            video.release()
         self._log.close()
 
 

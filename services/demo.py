@@ -1,0 +1,227 @@
+"""`facecast demo`: the main job on the embedded defaults, nothing to configure.
+
+Starts a zenoh router on loopback, enrols the synthetic gamer (cached after the first run), runs
+the analyzer and the renderer as separate processes talking over zenoh, plays about 10 s of the
+gamer's performance, and writes ``demo/demo.mp4`` (the gamer's two views | fitted landmarks |
+avatar) and ``demo/summary.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from facecast.errors import FacecastError, UsageError
+from facecast.progress import Progress
+
+PLAYER = "gamer"
+SESSION = "demo"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _facecast(*args: str, log: Path) -> subprocess.Popen:
+    out = log.open("w")
+    return subprocess.Popen([sys.executable, "-m", "facecast.cli", *args], stdout=out,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def _read_jsonl(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    lines = path.read_text().splitlines()
+    out = []
+    for line in lines:
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:  # a line still being written
+            break
+    return out
+
+
+def ensure_enrolled(cache: Path, avatars: list[str], quiet: bool) -> None:
+    """Enrol the avatars and the synthetic gamer into ``cache`` unless a valid profile is there."""
+    from enroll.profile import load_profile
+    from facecast import cli
+
+    profiles = cache / "profiles"
+    try:
+        profile = load_profile(profiles, PLAYER)
+        if all(a in profile.atms for a in avatars):
+            print(f"facecast demo: using the enrolled player in {profiles}", flush=True)
+            return
+    except FacecastError:
+        pass
+    print("facecast demo: enrolling the synthetic gamer (first run only; cached in "
+          f"{cache})", flush=True)
+    args = ["enroll", "gamer", "--player", PLAYER, "--synthetic", "--avatars", ",".join(avatars),
+            "--cache", str(cache / "models"), "--avatars-dir", str(cache / "avatars"),
+            "--profiles", str(profiles)]
+    if quiet:
+        args.append("--quiet")
+    code = cli.main(args)
+    if code != 0:
+        raise UsageError("enrolment failed (see above); rerun `make demo` once it is fixed")
+
+
+def compose(work: Path, out: Path, fps: float) -> int:
+    """demo.mp4: [raw views | fitted landmarks] above the avatar, one frame per rendered image."""
+    drawn = _read_jsonl(work / "drawn.jsonl")
+    raw = cv2.VideoCapture(str(work / "analyzer" / "raw.mp4"))
+    fitted = cv2.VideoCapture(str(work / "analyzer" / "views.mp4"))
+    avatar = cv2.VideoCapture(str(work / "render" / f"{PLAYER}.mp4"))
+    raws, fits = [], []
+    while True:
+        ok1, a = raw.read()
+        ok2, b = fitted.read()
+        if not (ok1 and ok2):
+            break
+        raws.append(a)
+        fits.append(b)
+    if not raws:
+        raise UsageError("the analyzer recorded no frames; see demo/work/analyzer.log")
+    writer = None
+    n = 0
+    for entry in drawn:
+        ok, av = avatar.read()
+        if not ok:
+            break
+        seq = min(int(entry["seq"]), len(raws) - 1)
+        left = np.vstack([raws[seq], fits[seq]])  # (2h, 2w)
+        h = left.shape[0]
+        av = cv2.resize(av, (int(round(av.shape[1] * h / av.shape[0])), h))
+        frame = np.hstack([left, av])
+        for text, x in (("cameras", 8), ("fitted landmarks", 8)):
+            y = 20 if text == "cameras" else raws[0].shape[0] + 20
+            cv2.putText(frame, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,
+                        cv2.LINE_AA)
+        cv2.putText(frame, f"avatar (seq {entry['seq']}, {entry['state']})", (left.shape[1] + 8, 20),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+        if writer is None:
+            writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), fps,
+                                     (frame.shape[1], frame.shape[0]))
+        writer.write(frame)
+        n += 1
+    for cap in (raw, fitted, avatar):
+        cap.release()
+    if writer is not None:
+        writer.release()
+    return n
+
+
+def retarget_error(cache: Path, analyzed: list[dict], avatar_name: str) -> float | None:
+    """Mean vertex distance / D_eye between the avatar driven through the ATM (from the analyzer's
+    fitted C_G) and the same avatar driven by the ground-truth action units."""
+    from enroll.avatar import avatar_dir, load_avatar
+    from enroll.profile import load_profile
+    from facecast.studio.avatars import make_avatar
+
+    model = load_avatar(avatar_dir(cache / "avatars", avatar_name))
+    A0 = load_profile(cache / "profiles", PLAYER).atms[avatar_name].A0
+    rig = make_avatar(avatar_name)
+    errs = []
+    for e in analyzed:
+        if "truth_intended" not in e:
+            return None
+        pred = model.vertex_map.vertices(A0 @ np.asarray(e["C"]))
+        true = rig.vertices(np.asarray(e["truth_intended"]))
+        errs.append(np.linalg.norm(pred - true, axis=1).mean() / model.d_eye)
+    return float(np.mean(errs)) if errs else None
+
+
+def demo(parser: argparse.ArgumentParser):
+    parser.add_argument("--out", type=Path, default=Path("demo"),
+                        help="folder for demo.mp4 and summary.json (default demo)")
+    parser.add_argument("--seconds", type=float, default=10.0, help="length of the performance")
+    parser.add_argument("--fps", type=float, default=25.0, help="camera frame rate")
+    parser.add_argument("--avatar", default="cartoon", help="avatar to drive (default cartoon)")
+    parser.add_argument("--cache", type=Path, default=None,
+                        help="enrolment cache (default <out>/.cache)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the performance")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+    def run(args) -> int:
+        if args.seconds <= 0 or args.fps <= 0:
+            raise UsageError("--seconds and --fps must be positive")
+        out = args.out
+        work = out / "work"
+        work.mkdir(parents=True, exist_ok=True)
+        cache = args.cache or out / ".cache"
+        ensure_enrolled(cache, [args.avatar], args.quiet)
+        n_frames = int(round(args.seconds * args.fps))
+        endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        print(f"facecast demo: router on {endpoint}; analyzer and renderer start", flush=True)
+        router = _facecast("router", "--listen", endpoint, log=work / "router.log")
+        procs = [router]
+        try:
+            time.sleep(0.5)
+            if router.poll() is not None:
+                raise UsageError(f"the router did not start; see {work / 'router.log'}")
+            renderer = _facecast(
+                "renderer", "--connect", endpoint, "--session", SESSION, "--avatars-dir",
+                str(cache / "avatars"), "--avatar", args.avatar, "--out", str(work / "render"),
+                "--frame-log", str(work / "drawn.jsonl"), "--stats", str(work / "renderer.json"),
+                "--fps", str(args.fps), "--size", "640x480", "--idle-exit", "3",
+                log=work / "renderer.log")
+            procs.append(renderer)
+            analyzer = _facecast(
+                "analyzer", "--connect", endpoint, "--session", SESSION, "--player", PLAYER,
+                "--profiles", str(cache / "profiles"), "--synthetic", "--frames", str(n_frames),
+                "--fps", str(args.fps), "--seed", str(args.seed), "--record",
+                str(work / "analyzer"), "--stats", str(work / "analyzer.json"),
+                log=work / "analyzer.log")
+            procs.append(analyzer)
+            with Progress(n_frames, "streaming", quiet=args.quiet) as bar:
+                while analyzer.poll() is None:
+                    done = len(_read_jsonl(work / "analyzer" / "analyzer.jsonl"))
+                    bar.advance(done - bar.done)
+                    if renderer.poll() is not None:
+                        raise UsageError(f"the renderer stopped early; see {work / 'renderer.log'}")
+                    time.sleep(0.25)
+                bar.advance(n_frames - bar.done)
+            if analyzer.returncode != 0:
+                raise UsageError(f"the analyzer failed; see {work / 'analyzer.log'}")
+            renderer.wait(timeout=60)
+        finally:
+            for p in procs[::-1]:
+                if p.poll() is None:
+                    p.terminate()
+                    try:
+                        p.wait(timeout=15)
+                    except subprocess.TimeoutExpired:
+                        p.kill()
+        analyzed = _read_jsonl(work / "analyzer" / "analyzer.jsonl")
+        drawn = _read_jsonl(work / "drawn.jsonl")
+        a_stats = json.loads((work / "analyzer.json").read_text())
+        first: dict[int, float] = {}
+        for d in drawn:
+            first.setdefault(int(d["seq"]), d["drawn_at"] - d["capture_time"])
+        lat = np.array(list(first.values())) * 1000.0
+        n = compose(work, out / "demo.mp4", args.fps)
+        summary = {
+            "frames": a_stats["frames"], "fps": a_stats["fps"],
+            "bytes_per_frame": a_stats["bytes_per_frame"],
+            "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
+            "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
+            "retarget_err_mean": retarget_error(cache, analyzed, args.avatar),
+            "fit_ms_median": a_stats["fit_ms_median"], "modes": a_stats["modes"],
+            "rendered": len(drawn), "video_frames": n, "avatar": args.avatar,
+        }
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        print(json.dumps(summary, indent=2))
+        print(f"facecast demo: wrote {out / 'demo.mp4'} and {out / 'summary.json'}")
+        return 0
+
+    return run
