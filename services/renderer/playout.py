@@ -202,6 +202,7 @@ class Playout:
     def __init__(self, config: PlayoutConfig = PlayoutConfig()) -> None:
         self.config = config
         self._players: dict[str, PlayerBuffer] = {}
+        self._retired: dict[str, int] = dict.fromkeys(OUTCOMES + STATES, 0)
         self.despawned = 0
 
     @property
@@ -225,14 +226,17 @@ class Playout:
 
     def despawn(self, player: str) -> bool:
         """Forget a player (its liveliness token went); True if it was there."""
-        if self._players.pop(player, None) is None:
+        buffer = self._players.pop(player, None)
+        if buffer is None:
             return False
+        for k, v in buffer.counts.items():
+            self._retired[k] += v
         self.despawned += 1
         return True
 
     def counts(self) -> dict[str, int]:
-        """Outcome and state counters summed over the players present."""
-        total = dict.fromkeys(OUTCOMES + STATES, 0)
+        """Outcome and state counters summed over every player, those that left included."""
+        total = dict(self._retired)
         for buffer in self._players.values():
             for k, v in buffer.counts.items():
                 total[k] += v

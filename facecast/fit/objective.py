@@ -1,0 +1,444 @@
+"""The fitting objective (paper eqs. 5-6) for a whole population and any number of calibrated cameras.
+
+For chromosome ``X = [C..., P...]`` and camera k: the model shape ``shape(C)`` is posed by P
+(``X_world = s·R@x + [tx, ty, 0]``; an optional 7th pose gene ``tz`` replaces the 0 — two cameras
+can tell the head's depth, and a face rotating about the neck moves in depth), projected through
+camera k, and the camera's image is sampled (bilinear) at the reference frame's pixels through the
+piecewise-affine warp. Over the pixels of the triangles camera k sees (and that fall inside its
+image) both the sampled texture and the model texture ``M(C)`` are photometrically normalised (zero
+mean, unit variance over those pixels), and
+
+    e_k = sqrt( (sum_visible (I_k - M)^2 + n_hidden · HIDDEN_COST) / n_px )
+
+i.e. eq. (5) divided by the pixel count so that cameras are comparable, every reference pixel the
+camera cannot see costing HIDDEN_COST (else hiding the face behind itself would pay). For z-scored
+textures ``sum_visible (I_k - M)^2 = n_visible (2 - 2·corr(I_k, M))``, which the fast kernel uses to
+get every error in one pass. A chromosome whose camera sees fewer than ``min_visible`` of the frame's
+pixels scores ``PENALTY + (min_visible - fraction) / min_visible``, worse than any real error.
+
+One *warp* is one chromosome sampled in one camera; :class:`Evaluation` reports how many were done.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from ..errors import DataError, UsageError
+from ..geometry import Camera, euler_to_matrix_batch
+
+N_POSE = 6
+PENALTY = 2.0  # the largest possible error of two z-scored textures (correlation -1)
+# What a reference pixel the camera does not see costs, in squared z-score units: a match with
+# correlation 0.5. Without it a pose that hides most of the face (a few pixels match anything) wins.
+HIDDEN_COST = 1.0
+KERNELS = ("numba", "numpy", "remap")
+
+
+@dataclass(frozen=True, eq=False)
+class KernelTables:
+    """What the kernels need from a model, computed once per model.
+
+    shape_mean: (68, 3); shape_basis: (n_C, 68, 3) with ``shape(C) = shape_mean + C @ shape_basis``;
+    tex_mean: (n_px,) float32 and tex_basis: (n_C, n_px) float32 with ``M(C) = tex_mean + C @ tex_basis``,
+    both in ``order`` (pixels sorted by triangle); triangles: (n_tri, 3); pixel_xy: (n_px, 2) reference
+    positions in ``order``; tri_start: (n_tri + 1,) start of each triangle's pixels; bary_affine:
+    (n_tri, 3, 3) maps [x, y, 1] of a reference pixel to its barycentric weights; order: (n_px,) the
+    model's pixel index of each sorted pixel.
+    """
+
+    n_params: int
+    n_pixels: int
+    shape_mean: np.ndarray
+    shape_basis: np.ndarray
+    tex_mean: np.ndarray
+    tex_basis: np.ndarray
+    triangles: np.ndarray
+    pixel_xy: np.ndarray
+    tri_start: np.ndarray
+    bary_affine: np.ndarray
+    order: np.ndarray
+
+    @classmethod
+    def from_model(cls, model) -> KernelTables:
+        """Tables from any model exposing ``n_params``, ``shape(C)``, ``texture(C)`` and ``ref``.
+
+        The shape and texture are affine in C for an AAM (eqs. 1-3); they are read off the model at
+        C = 0 and at the unit vectors, and checked at a random C.
+        """
+        n_c = int(model.n_params)
+        ref = model.ref
+        eye = np.vstack([np.zeros(n_c), np.eye(n_c)])
+        shapes = np.asarray(model.shape(eye), dtype=np.float64)
+        textures = np.asarray(model.texture(eye), dtype=np.float64)
+        shape_mean, shape_basis = shapes[0], shapes[1:] - shapes[0]
+        tex_mean, tex_basis = textures[0], textures[1:] - textures[0]
+        probe = np.random.default_rng(0).normal(size=n_c) * np.asarray(model.c_std, dtype=np.float64)
+        ok_s = np.allclose(model.shape(probe), shape_mean + np.tensordot(probe, shape_basis, 1), atol=1e-8)
+        ok_t = np.allclose(model.texture(probe), tex_mean + probe @ tex_basis, atol=1e-3)
+        if not (ok_s and ok_t):
+            raise DataError("the model's shape or texture is not affine in its parameters C; "
+                            "the fitting kernel needs an AAM built by facecast.aam")
+        tri = np.asarray(ref.triangles, dtype=np.int64)
+        pixel_tri = np.asarray(ref.pixel_tri, dtype=np.int64)
+        order = np.argsort(pixel_tri, kind="stable")
+        counts = np.bincount(pixel_tri, minlength=len(tri))
+        tri_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        corners = np.asarray(ref.shape_xy, dtype=np.float64)[tri]  # (n_tri, 3, 2)
+        homog = np.concatenate([corners, np.ones((len(tri), 3, 1))], axis=2)  # rows [x, y, 1]
+        # bary = B @ [x, y, 1] with B = inv(homog^T): the corners map to the unit vectors.
+        bary_affine = np.linalg.inv(np.swapaxes(homog, 1, 2))
+        arrays = dict(shape_mean=shape_mean, shape_basis=shape_basis,
+                      tex_mean=tex_mean[order].astype(np.float32),
+                      tex_basis=np.ascontiguousarray(tex_basis[:, order]).astype(np.float32),
+                      triangles=tri, pixel_xy=np.ascontiguousarray(np.asarray(ref.pixel_xy)[order]),
+                      tri_start=tri_start, bary_affine=bary_affine, order=order)
+        for a in arrays.values():
+            a.setflags(write=False)
+        return cls(n_params=n_c, n_pixels=int(ref.n_pixels), **arrays)
+
+
+@dataclass(frozen=True, eq=False)
+class Evaluation:
+    """F: (n, n_cam) errors; n_visible: (n, n_cam) pixels compared; warps: n * n_cam."""
+
+    F: np.ndarray
+    n_visible: np.ndarray
+    warps: int
+
+
+def split(X: np.ndarray, n_params: int) -> tuple[np.ndarray, np.ndarray]:
+    """Chromosomes (n, n_C + 6) or (n, n_C + 7) -> (C (n, n_C), P (n, 7)).
+
+    The optional 7th pose gene is the head's depth ``tz`` (metres along world z); without it tz = 0,
+    the paper's pose. ``X_world = s·R@x + [tx, ty, tz]``.
+    """
+    X = np.atleast_2d(np.asarray(X, dtype=np.float64))
+    n_pose = X.shape[1] - n_params
+    if n_pose not in (N_POSE, N_POSE + 1):
+        raise UsageError(f"chromosomes need {n_params} appearance + {N_POSE} pose genes (+ an optional "
+                         f"depth gene), got {X.shape[1]} genes")
+    P = np.zeros((X.shape[0], N_POSE + 1))
+    P[:, :n_pose] = X[:, n_params:]
+    return X[:, :n_params], P
+
+
+def pose_points(shapes: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """``s·R@x + [tx, ty, tz]``: shapes (n, 68, 3), P (n, 6) or (n, 7) -> world points (n, 68, 3)."""
+    R = euler_to_matrix_batch(P[:, :3])
+    world = np.einsum("nij,nkj->nki", R, shapes) * P[:, 5, None, None]
+    world[..., 0] += P[:, 3, None]
+    world[..., 1] += P[:, 4, None]
+    if P.shape[1] > N_POSE:
+        world[..., 2] += P[:, 6, None]
+    return world
+
+
+def geometry(tables: KernelTables, X: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Landmarks and triangle visibility of a population in one camera.
+
+    X: (n, n_C + 6 [+ 1]) -> (landmarks (n, 68, 2) pixels, tri_visible (n, n_tri) bool). A triangle is
+    visible when it faces the camera centre and all its corners are in front of the camera.
+    """
+    C, P = split(X, tables.n_params)
+    shapes = tables.shape_mean + np.tensordot(C, tables.shape_basis, axes=1)
+    world = pose_points(shapes, P)
+    uv, depth = camera.project(world)
+    tri = tables.triangles
+    a, b, c = world[:, tri[:, 0]], world[:, tri[:, 1]], world[:, tri[:, 2]]
+    normal = np.cross(b - a, c - a)
+    facing = np.einsum("ntk,ntk->nt", normal, camera.center - (a + b + c) / 3.0) > 0
+    in_front = np.all(depth[:, tri] > 1e-6, axis=2)
+    return uv, facing & in_front
+
+
+def model_texture(tables: KernelTables, C: np.ndarray) -> np.ndarray:
+    """M(C) in the tables' pixel order: C (n, n_C) -> (n, n_px) float32."""
+    return tables.tex_mean + np.asarray(C, dtype=np.float32) @ tables.tex_basis
+
+
+def _finish(s_i, s_ii, s_m, s_mm, s_im, cnt, n_px, min_visible):
+    """Errors from per-chromosome moments (all (n,) float64)."""
+    cnt = np.asarray(cnt, dtype=np.float64)
+    safe = np.maximum(cnt, 1.0)
+    var_i = s_ii / safe - (s_i / safe) ** 2
+    var_m = s_mm / safe - (s_m / safe) ** 2
+    cov = s_im / safe - (s_i / safe) * (s_m / safe)
+    denom = np.sqrt(np.maximum(var_i, 0.0) * np.maximum(var_m, 0.0))
+    corr = np.where(denom > 1e-12, cov / np.where(denom > 1e-12, denom, 1.0), 0.0)
+    frac = cnt / n_px
+    err2 = np.maximum(2.0 - 2.0 * np.clip(corr, -1.0, 1.0), 0.0)
+    err = np.sqrt(frac * err2 + (1.0 - frac) * HIDDEN_COST)
+    return np.where(frac >= min_visible, err, PENALTY + (min_visible - frac) / min_visible)
+
+
+@njit(cache=True, fastmath=False)
+def _geometry_one(c, pose, shape_mean, shape_basis, K, Rc, tc, centre, triangles, lm,
+                  vis):  # pragma: no cover
+    """Landmarks (68, 2) into ``lm`` and triangle visibility (n_tri,) into ``vis`` for one chromosome."""
+    n_pts = shape_mean.shape[0]
+    n_c = c.shape[0]
+    cp, sp = np.cos(pose[0]), np.sin(pose[0])
+    cy, sy = np.cos(pose[1]), np.sin(pose[1])
+    cr, sr = np.cos(pose[2]), np.sin(pose[2])
+    r00 = cr * cy
+    r01 = cr * sy * sp - sr * cp
+    r02 = cr * sy * cp + sr * sp
+    r10 = sr * cy
+    r11 = sr * sy * sp + cr * cp
+    r12 = sr * sy * cp - cr * sp
+    r20 = -sy
+    r21 = cy * sp
+    r22 = cy * cp
+    scale = pose[5]
+    world = np.empty((n_pts, 3))
+    depth = np.empty(n_pts)
+    for k in range(n_pts):
+        x = shape_mean[k, 0]
+        y = shape_mean[k, 1]
+        z = shape_mean[k, 2]
+        for j in range(n_c):
+            x += c[j] * shape_basis[j, k, 0]
+            y += c[j] * shape_basis[j, k, 1]
+            z += c[j] * shape_basis[j, k, 2]
+        wx = scale * (r00 * x + r01 * y + r02 * z) + pose[3]
+        wy = scale * (r10 * x + r11 * y + r12 * z) + pose[4]
+        wz = scale * (r20 * x + r21 * y + r22 * z) + pose[6]
+        world[k, 0] = wx
+        world[k, 1] = wy
+        world[k, 2] = wz
+        px = Rc[0, 0] * wx + Rc[0, 1] * wy + Rc[0, 2] * wz + tc[0]
+        py = Rc[1, 0] * wx + Rc[1, 1] * wy + Rc[1, 2] * wz + tc[1]
+        pz = Rc[2, 0] * wx + Rc[2, 1] * wy + Rc[2, 2] * wz + tc[2]
+        depth[k] = pz
+        lm[k, 0] = K[0, 0] * px / pz + K[0, 1] * py / pz + K[0, 2]
+        lm[k, 1] = K[1, 1] * py / pz + K[1, 2]
+    for t in range(triangles.shape[0]):
+        a = triangles[t, 0]
+        b = triangles[t, 1]
+        d = triangles[t, 2]
+        e1x = world[b, 0] - world[a, 0]
+        e1y = world[b, 1] - world[a, 1]
+        e1z = world[b, 2] - world[a, 2]
+        e2x = world[d, 0] - world[a, 0]
+        e2y = world[d, 1] - world[a, 1]
+        e2z = world[d, 2] - world[a, 2]
+        nx = e1y * e2z - e1z * e2y
+        ny = e1z * e2x - e1x * e2z
+        nz = e1x * e2y - e1y * e2x
+        vx = centre[0] - (world[a, 0] + world[b, 0] + world[d, 0]) / 3.0
+        vy = centre[1] - (world[a, 1] + world[b, 1] + world[d, 1]) / 3.0
+        vz = centre[2] - (world[a, 2] + world[b, 2] + world[d, 2]) / 3.0
+        vis[t] = (nx * vx + ny * vy + nz * vz > 0) and depth[a] > 1e-6 and depth[b] > 1e-6 \
+            and depth[d] > 1e-6
+
+
+@njit(cache=True, fastmath=False)
+def _fused_numba(image, C, P, shape_mean, shape_basis, K, Rc, tc, centre, tex_mean, tex_basis, triangles,
+                 pixel_xy, tri_start, bary_affine, out, lm_out):  # pragma: no cover
+    """Geometry, model texture, warp and moments for a population in one camera, one chromosome at a
+    time: out (n, 6) gets [sum g, sum g^2, sum m, sum m^2, sum g m, count], lm_out (n, 68, 2)."""
+    n = C.shape[0]
+    n_c = C.shape[1]
+    n_px = tex_mean.shape[0]
+    n_tri = triangles.shape[0]
+    h, w = image.shape
+    xmax = w - 1.0
+    ymax = h - 1.0
+    vis = np.empty(n_tri, dtype=np.bool_)
+    M = np.empty(n_px, dtype=np.float32)
+    for i in range(n):
+        lm = lm_out[i]
+        _geometry_one(C[i], P[i], shape_mean, shape_basis, K, Rc, tc, centre, triangles, lm, vis)
+        for p in range(n_px):
+            M[p] = tex_mean[p]
+        for j in range(n_c):
+            cj = np.float32(C[i, j])
+            for p in range(n_px):
+                M[p] += cj * tex_basis[j, p]
+        s_i = 0.0
+        s_ii = 0.0
+        s_m = 0.0
+        s_mm = 0.0
+        s_im = 0.0
+        cnt = 0
+        for t in range(n_tri):
+            if not vis[t]:
+                continue
+            a00 = 0.0
+            a01 = 0.0
+            a02 = 0.0
+            a10 = 0.0
+            a11 = 0.0
+            a12 = 0.0
+            for j in range(3):
+                qx = lm[triangles[t, j], 0]
+                qy = lm[triangles[t, j], 1]
+                a00 += qx * bary_affine[t, j, 0]
+                a01 += qx * bary_affine[t, j, 1]
+                a02 += qx * bary_affine[t, j, 2]
+                a10 += qy * bary_affine[t, j, 0]
+                a11 += qy * bary_affine[t, j, 1]
+                a12 += qy * bary_affine[t, j, 2]
+            for p in range(tri_start[t], tri_start[t + 1]):
+                x = pixel_xy[p, 0]
+                y = pixel_xy[p, 1]
+                u = a00 * x + a01 * y + a02
+                v = a10 * x + a11 * y + a12
+                if not (u >= 0.0 and u <= xmax and v >= 0.0 and v <= ymax):
+                    continue
+                x0 = min(int(u), w - 2)
+                y0 = min(int(v), h - 2)
+                fx = u - x0
+                fy = v - y0
+                v00 = image[y0, x0]
+                v01 = image[y0, x0 + 1]
+                v10 = image[y0 + 1, x0]
+                v11 = image[y0 + 1, x0 + 1]
+                top = v00 + (v01 - v00) * fx
+                g = top + ((v10 + (v11 - v10) * fx) - top) * fy
+                m = np.float64(M[p])
+                s_i += g
+                s_ii += g * g
+                s_m += m
+                s_mm += m * m
+                s_im += g * m
+                cnt += 1
+        out[i, 0] = s_i
+        out[i, 1] = s_ii
+        out[i, 2] = s_m
+        out[i, 3] = s_mm
+        out[i, 4] = s_im
+        out[i, 5] = cnt
+
+
+def _prepare_image(image) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim != 2:
+        raise DataError(f"the fitting objective needs (H, W) grayscale images, got shape {img.shape}")
+    if img.shape[0] < 2 or img.shape[1] < 2:
+        raise DataError(f"image too small to sample: {img.shape}")
+    return np.ascontiguousarray(img, dtype=np.float32)
+
+
+def camera_errors(tables: KernelTables, image, camera: Camera, X, min_visible: float = 0.15,
+                  kernel: str = "numba", M: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Errors of a population in one camera: X (n, n_C + 6 [+ 1]) -> (errors (n,), n_visible (n,) int).
+
+    kernel: "numba" (default, one pass), "numpy" (vectorised reference) or "remap" (cv2.remap for
+    the sampling, numpy for the rest). ``M`` (n, n_px) may pass precomputed model textures in the
+    tables' pixel order (shared between cameras) to the numpy kernels; the numba kernel makes its own.
+    """
+    if kernel not in KERNELS:
+        raise UsageError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+    img = _prepare_image(image)
+    X = np.atleast_2d(np.asarray(X, dtype=np.float64))
+    if kernel == "numba":  # the fused kernel computes M itself
+        C, P = split(X, tables.n_params)
+        out = np.empty((len(X), 6))
+        lm = np.empty((len(X), tables.shape_mean.shape[0], 2))
+        _fused_numba(img, np.ascontiguousarray(C), np.ascontiguousarray(P), tables.shape_mean,
+                     tables.shape_basis, camera.K, camera.R, camera.t, camera.center, tables.tex_mean,
+                     tables.tex_basis, tables.triangles, tables.pixel_xy, tables.tri_start,
+                     tables.bary_affine, out, lm)
+        s_i, s_ii, s_m, s_mm, s_im, cnt = out.T
+        return _finish(s_i, s_ii, s_m, s_mm, s_im, cnt, tables.n_pixels, min_visible), cnt.astype(np.int64)
+    lm, tri_vis = geometry(tables, X, camera)
+    if M is None:
+        M = model_texture(tables, X[:, : tables.n_params])
+    g, mask = _sample_vectorised(tables, img, lm, tri_vis, use_remap=(kernel == "remap"))
+    M64 = M.astype(np.float64)
+    g = np.where(mask, g, 0.0)
+    Mm = np.where(mask, M64, 0.0)
+    cnt = mask.sum(axis=1)
+    err = _finish(g.sum(1), (g * g).sum(1), Mm.sum(1), (Mm * Mm).sum(1), (g * Mm).sum(1), cnt,
+                  tables.n_pixels, min_visible)
+    return err, cnt.astype(np.int64)
+
+
+def _sample_vectorised(tables: KernelTables, img: np.ndarray, lm: np.ndarray, tri_vis: np.ndarray,
+                       use_remap: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Sampled texture (n, n_px) float64 and mask (n, n_px) bool, in the tables' pixel order."""
+    pixel_tri = np.repeat(np.arange(len(tables.triangles)), np.diff(tables.tri_start))
+    hom = np.concatenate([tables.pixel_xy, np.ones((tables.n_pixels, 1))], axis=1)
+    bary = np.einsum("pjk,pk->pj", tables.bary_affine[pixel_tri], hom)  # (n_px, 3)
+    corners = lm[:, tables.triangles[pixel_tri]]  # (n, n_px, 3, 2)
+    pos = np.einsum("pj,npjd->npd", bary, corners)
+    h, w = img.shape
+    u, v = pos[..., 0], pos[..., 1]
+    inside = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+    mask = inside & tri_vis[:, pixel_tri]
+    if use_remap:
+        import cv2
+
+        mx = np.where(inside, u, -10.0).astype(np.float32)
+        my = np.where(inside, v, -10.0).astype(np.float32)
+        g = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return g.astype(np.float64), mask
+    uc = np.clip(np.where(inside, u, 0.0), 0, w - 1)
+    vc = np.clip(np.where(inside, v, 0.0), 0, h - 1)
+    x0 = np.minimum(uc.astype(np.intp), w - 2)
+    y0 = np.minimum(vc.astype(np.intp), h - 2)
+    fx, fy = uc - x0, vc - y0
+    v00, v01 = img[y0, x0], img[y0, x0 + 1]
+    v10, v11 = img[y0 + 1, x0], img[y0 + 1, x0 + 1]
+    top = v00 + (v01 - v00) * fx
+    return top + ((v10 + (v11 - v10) * fx) - top) * fy, mask
+
+
+def evaluate(tables: KernelTables, X, images: Sequence, cameras: Sequence[Camera], min_visible: float = 0.15,
+             kernel: str = "numba") -> Evaluation:
+    """All objectives of a population: X (n, n_C + 6 [+ 1]), one image (H, W) per camera.
+
+    Returns an :class:`Evaluation`.
+    """
+    if len(images) != len(cameras) or not cameras:
+        raise UsageError(f"give one image per camera: {len(images)} images for {len(cameras)} cameras")
+    X = np.atleast_2d(np.asarray(X, dtype=np.float64))
+    M = None if kernel == "numba" else model_texture(tables, X[:, : tables.n_params])
+    F = np.empty((len(X), len(cameras)))
+    vis = np.empty((len(X), len(cameras)), dtype=np.int64)
+    for k, (img, cam) in enumerate(zip(images, cameras, strict=True)):
+        F[:, k], vis[:, k] = camera_errors(tables, img, cam, X, min_visible, kernel, M)
+    return Evaluation(F=F, n_visible=vis, warps=len(X) * len(cameras))
+
+
+def reference_errors(model, image, camera: Camera, X, min_visible: float = 0.15) -> np.ndarray:
+    """The plain definition, through the model's own methods, for tests: X (n, n_C + 6[+1]) -> (n,).
+
+    Per chromosome: shape, pose, project, warp (W @ landmarks, bilinear), mask by the model's
+    visible triangles and the image border, z-score both textures over the mask, RMS difference.
+    """
+    from ..aam.reference import bilinear
+
+    X = np.atleast_2d(np.asarray(X, dtype=np.float64))
+    n_c = int(model.n_params)
+    img = _prepare_image(image)
+    out = np.empty(len(X))
+    for i, x in enumerate(X):
+        C, P = x[:n_c], x[n_c:n_c + N_POSE]
+        world = model.pose(model.shape(C), P)
+        if x.size > n_c + N_POSE:
+            world = world + np.array([0.0, 0.0, x[n_c + N_POSE]])
+        uv, depth = camera.project(world)
+        tri_vis = model.visible_triangles(world, camera) & np.all(depth[model.ref.triangles] > 1e-6, axis=1)
+        pos = model.ref.W @ uv
+        g, valid = bilinear(img, pos)
+        mask = valid & tri_vis[model.ref.pixel_tri]
+        frac = mask.sum() / model.ref.n_pixels
+        if frac < min_visible:
+            out[i] = PENALTY + (min_visible - frac) / min_visible
+            continue
+        gi = g[mask].astype(np.float64)
+        mi = model.texture(C)[mask].astype(np.float64)
+        if gi.std() <= 1e-12 or mi.std() <= 1e-12:
+            out[i] = np.sqrt(frac * 2.0 + (1 - frac) * HIDDEN_COST)  # flat: correlates with nothing
+            continue
+        zi = (gi - gi.mean()) / gi.std()
+        zm = (mi - mi.mean()) / mi.std()
+        out[i] = np.sqrt((np.sum((zi - zm) ** 2) + (model.ref.n_pixels - mask.sum()) * HIDDEN_COST)
+                         / model.ref.n_pixels)
+    return out

@@ -1,0 +1,63 @@
+"""Tracking (paper sec. 4.2 and 6.3): each frame is fitted starting around the previous frame's
+solution, in a small box and with a small budget; when the error says the face is lost, the frame is
+fitted again from scratch (generic search)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..geometry import Camera
+from .fitter import FitResult, fit_frame, search_box
+from .objective import KernelTables
+
+
+@dataclass(frozen=True)
+class TrackSettings:
+    """budget_warps, pop_size: per tracked frame; seed_c, seed_pose: spread of the seeded population
+    (C in units of σ, pose genes in radians / metres / scale); box_c, box_pose: half-widths of the
+    search box around the previous solution (same units; the 7th entries are for the depth gene tz,
+    used when the prior has one); lost_error: a mean objective above it means
+    the track is lost; generic_budget: warps of the re-initialising generic fit (None: its default)."""
+
+    budget_warps: int = 800
+    pop_size: int = 40
+    seed_c: float = 0.3
+    seed_pose: tuple[float, ...] = (0.04, 0.06, 0.04, 0.006, 0.006, 0.03, 0.006)
+    box_c: float = 1.5
+    box_pose: tuple[float, ...] = (0.25, 0.4, 0.25, 0.03, 0.03, 0.15, 0.03)
+    lost_error: float = 0.75
+    generic_budget: int | None = None
+
+
+def track_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], prior: FitResult | None, *,
+                rng: np.random.Generator, settings: TrackSettings = TrackSettings(), mode: str = "moaam",
+                tables: KernelTables | None = None, depth: bool = False) -> FitResult:
+    """Fit one frame of a sequence. prior: the previous frame's result, or None for the first frame.
+
+    Returns the tracked result, or, when its error exceeds ``settings.lost_error``, a generic fit of
+    the same frame with ``reinitialised`` set and the warps of both attempts counted. ``depth``: the
+    generic fits also search the depth gene (tracked fits follow the prior's genes).
+    """
+    tables = KernelTables.from_model(model) if tables is None else tables
+    if prior is None:
+        return fit_frame(model, images, cameras, rng=rng, mode=mode, budget_warps=settings.generic_budget,
+                         tables=tables, depth=depth)
+    c_std = np.asarray(model.c_std, dtype=np.float64)
+    generic = search_box(model, cameras, None, use_detector=False, depth=prior.depth_gene)
+    n_pose = prior.x.size - c_std.size
+    half = np.concatenate([settings.box_c * c_std, settings.box_pose[:n_pose]])
+    box = generic.around(prior.x, half)
+    sigma = np.concatenate([settings.seed_c * c_std, settings.seed_pose[:n_pose]])
+    res = fit_frame(model, images, cameras, rng=rng, mode=mode, budget_warps=settings.budget_warps,
+                    pop_size=settings.pop_size, box=box, prior=prior, seed_sigma=sigma, tables=tables)
+    if res.error <= settings.lost_error:
+        return res
+    again = fit_frame(model, images, cameras, rng=rng, mode=mode, budget_warps=settings.generic_budget,
+                      tables=tables, depth=depth)
+    if again.error >= res.error:
+        return replace(res, warps=res.warps + again.warps, seconds=res.seconds + again.seconds)
+    return replace(again, warps=res.warps + again.warps, seconds=res.seconds + again.seconds,
+                   reinitialised=True)

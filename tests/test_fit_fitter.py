@@ -1,0 +1,145 @@
+"""Fitting synthetic frames: MOAAM, SOAAM, tracking, the search box and determinism."""
+
+import numpy as np
+import pytest
+
+from facecast import metrics
+from facecast.aam.model import build_from_samples
+from facecast.aam.synthetic import synthetic_samples
+from facecast.errors import UsageError
+from facecast.fit import fitter, tracker
+from facecast.fit.objective import KernelTables
+from facecast.fit.scene import render_instance
+from facecast.studio.rig import make_rig
+
+
+@pytest.fixture(scope="module")
+def model():
+    return build_from_samples(synthetic_samples(np.random.default_rng(0), 30, 128), frame=64)
+
+
+@pytest.fixture(scope="module")
+def tables(model):
+    return KernelTables.from_model(model)
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return make_rig(3, angle_deg=25.0)  # left, centre, right; left + right are the stereo pair
+
+
+def _frame(model, rig, yaw_deg, seed):
+    rng = np.random.default_rng(seed)
+    C = model.sample_params(rng, 1, 0.6)[0]
+    P = np.array([0.05, np.radians(yaw_deg), -0.03, 0.01, -0.008, 1.03])
+    return render_instance(model, C, P, rig.cameras, rng)
+
+
+def test_locate_face_and_search_box_contain_the_truth(model, rig):
+    frame = _frame(model, rig, 10.0, 3)
+    cam = rig.cameras[1]
+    found = fitter.locate_face(model, frame.images[1], cam)
+    assert np.hypot(found.xy[0] - frame.P[3], found.xy[1] - frame.P[4]) < 0.015
+    for box in (fitter.search_box(model, rig.cameras, frame.images),
+                fitter.search_box(model, rig.cameras, frame.images, use_detector=False)):
+        x = np.concatenate([frame.C, frame.P])
+        assert np.all(box.low <= x) and np.all(x <= box.high)
+    xy = fitter.pixel_to_plane(cam, cam.project(np.array([[0.03, -0.02, 0.0]]))[0])
+    np.testing.assert_allclose(xy, [[0.03, -0.02]], atol=1e-9)
+
+
+def test_moaam_stereo_fit_converges_to_truth(model, tables, rig):
+    frame = _frame(model, rig, 15.0, 4)
+    stereo = [rig.cameras[0], rig.cameras[2]]
+    res = fitter.fit_frame(model, [frame.images[0], frame.images[2]], stereo, rng=np.random.default_rng(0),
+                           budget_warps=3200, tables=tables)
+    assert res.mode == "moaam" and res.warps <= 3200 + 2
+    g_mean, g_max = metrics.gte(res.landmarks, frame.landmarks[[0, 2]])
+    assert np.all(g_mean < 0.1) and np.all(g_max < 0.2), (g_mean, g_max)
+    assert abs(res.P[1] - frame.P[1]) < np.radians(6.0)
+    # the result projected into the centre camera (the paper's comparison)
+    centre = model.project(model.shape(res.C), res.P, rig.cameras[1])
+    assert metrics.gte(centre, frame.landmarks[1])[0] < 0.1
+    assert res.landmarks.shape == (2, 68, 2) and res.visible.shape == (2, 68) and res.visible.any()
+
+
+def test_soaam_single_camera_fit_converges(model, tables, rig):
+    frame = _frame(model, rig, -5.0, 5)
+    res = fitter.fit_frame(model, frame.images[1:2], rig.cameras[1:2], rng=np.random.default_rng(1),
+                           mode="soaam", budget_warps=1600, tables=tables)
+    assert res.mode == "soaam" and res.region == "R1" and res.cameras_used == (0,)
+    assert metrics.gte(res.landmarks[0], frame.landmarks[1])[0] < 0.1
+    assert list(res.history) == sorted(res.history, reverse=True)  # elitist: never worse
+
+
+def test_turned_face_switches_to_the_camera_it_faces(model, tables, rig):
+    frame = _frame(model, rig, -55.0, 6)
+    stereo = [rig.cameras[0], rig.cameras[2]]
+    res = fitter.fit_frame(model, [frame.images[0], frame.images[2]], stereo, rng=np.random.default_rng(2),
+                           budget_warps=3200, tables=tables)
+    assert res.region == "R2" and res.cameras_used == (0,)
+    assert metrics.gte(res.landmarks[0], frame.landmarks[0])[0] < 0.15
+
+
+def test_same_seed_same_fit_other_seed_differs(model, tables, rig):
+    frame = _frame(model, rig, 0.0, 7)
+    stereo = [rig.cameras[0], rig.cameras[2]]
+    imgs = [frame.images[0], frame.images[2]]
+    a, b, c = (fitter.fit_frame(model, imgs, stereo, rng=np.random.default_rng(s), budget_warps=600,
+                                pop_size=50, tables=tables) for s in (9, 9, 10))
+    np.testing.assert_array_equal(a.x, b.x)
+    np.testing.assert_array_equal(a.errors, b.errors)
+    assert not np.array_equal(a.x, c.x)
+
+
+def test_tracking_follows_a_small_motion_with_a_small_budget(model, tables, rig):
+    stereo = [rig.cameras[0], rig.cameras[2]]
+    first = _frame(model, rig, 5.0, 8)
+    prior = fitter.fit_frame(model, [first.images[0], first.images[2]], stereo, rng=np.random.default_rng(3),
+                             budget_warps=3200, tables=tables)
+    rng = np.random.default_rng(8)
+    P2 = first.P + np.array([0.02, np.radians(4.0), 0.0, 0.004, -0.003, 0.0])
+    second = render_instance(model, first.C, P2, rig.cameras, rng)
+    res = tracker.track_frame(model, [second.images[0], second.images[2]], stereo, prior,
+                              rng=np.random.default_rng(4), tables=tables)
+    assert not res.reinitialised
+    assert res.warps <= tracker.TrackSettings().budget_warps + 2
+    assert np.all(metrics.gte(res.landmarks, second.landmarks[[0, 2]])[0] < 0.1)
+
+
+def test_tracker_reinitialises_when_lost(model, tables, rig):
+    stereo = [rig.cameras[0], rig.cameras[2]]
+    frame = _frame(model, rig, 0.0, 9)
+    imgs = [frame.images[0], frame.images[2]]
+    far = np.concatenate([frame.C, frame.P + np.array([0, 0, 0, 0.06, 0.05, 0])])
+    lost = fitter.fit_frame(model, imgs, stereo, rng=np.random.default_rng(5), budget_warps=200, pop_size=50,
+                            box=fitter.SearchBox(far - 1e-3, far + 1e-3), tables=tables)
+    assert lost.error > tracker.TrackSettings().lost_error
+    settings = tracker.TrackSettings(budget_warps=400, pop_size=40, generic_budget=2000)
+    res = tracker.track_frame(model, imgs, stereo, lost, rng=np.random.default_rng(6), settings=settings,
+                              tables=tables)
+    assert res.reinitialised and res.warps > 2000
+    assert np.all(metrics.gte(res.landmarks, frame.landmarks[[0, 2]])[0] < 0.15)
+
+
+def test_refinement_never_makes_it_worse(model, tables, rig):
+    frame = _frame(model, rig, 10.0, 10)
+    kw = dict(rng=np.random.default_rng(7), budget_warps=600, pop_size=50, tables=tables, mode="soaam")
+    plain = fitter.fit_frame(model, frame.images[1:2], rig.cameras[1:2], **kw)
+    kw["rng"] = np.random.default_rng(7)
+    refined = fitter.fit_frame(model, frame.images[1:2], rig.cameras[1:2], refine=True, **kw)
+    assert refined.errors[0] <= plain.errors[0] + 1e-12
+    assert refined.warps > plain.warps
+
+
+def test_bad_arguments_raise(model, tables, rig):
+    frame = _frame(model, rig, 0.0, 11)
+    with pytest.raises(UsageError):
+        fitter.fit_frame(model, frame.images[:1], rig.cameras[:2], rng=np.random.default_rng(0),
+                         tables=tables)
+    with pytest.raises(UsageError):
+        fitter.fit_frame(model, frame.images[:1], rig.cameras[:1], rng=np.random.default_rng(0), mode="x")
+    with pytest.raises(UsageError):
+        fitter.fit_frame(model, frame.images[:1], rig.cameras[:1], rng=np.random.default_rng(0),
+                         budget_warps=10, tables=tables)
+

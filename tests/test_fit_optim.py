@@ -1,0 +1,160 @@
+"""GA and NSGA-II against pymoo and simple references."""
+
+import numpy as np
+import pytest
+from pymoo.algorithms.moo.nsga2 import NSGA2
+from pymoo.indicators.igd import IGD
+from pymoo.operators.survival.rank_and_crowding.metrics import calc_crowding_distance
+from pymoo.optimize import minimize
+from pymoo.problems import get_problem
+from pymoo.util.nds.non_dominated_sorting import NonDominatedSorting
+
+from facecast.errors import UsageError
+from facecast.fit import ga, nsga2
+from facecast.fit.ga import Operators
+
+
+def _pymoo_ranks(F):
+    ranks = np.empty(len(F), dtype=int)
+    for r, front in enumerate(NonDominatedSorting().do(F)):
+        ranks[front] = r
+    return ranks
+
+
+@pytest.mark.parametrize("n, m, integer", [(40, 2, False), (100, 3, False), (200, 2, False),
+                                           (60, 2, True), (80, 4, True)])
+def test_ranks_and_crowding_equal_pymoo(n, m, integer):
+    rng = np.random.default_rng(n * 10 + m)
+    F = rng.integers(0, 6, size=(n, m)).astype(float) if integer else rng.random((n, m))
+    ranks = nsga2.fast_non_dominated_sort(F)
+    np.testing.assert_array_equal(ranks, _pymoo_ranks(F))
+    for r in range(ranks.max() + 1):
+        idx = np.flatnonzero(ranks == r)
+        ours = nsga2.crowding_distance(F[idx])
+        theirs = calc_crowding_distance(F[idx]) if len(idx) > 2 else np.full(len(idx), np.inf)
+        np.testing.assert_allclose(ours, theirs, rtol=1e-12, atol=1e-12)
+
+
+def test_dominance_by_hand():
+    F = np.array([[1.0, 1.0], [2.0, 2.0], [1.0, 2.0], [0.0, 3.0], [1.0, 1.0]])
+    np.testing.assert_array_equal(nsga2.fast_non_dominated_sort(F), [0, 2, 1, 0, 0])
+    D = nsga2.dominance_matrix(F)
+    assert D[0, 1] and D[0, 2] and not D[0, 4] and not D[3, 0]
+
+
+def _run_nsga2(problem, seed, n_gen=200, pop=100):
+    ops = Operators(mutation_sigma=0.07, mutation_prob=3.0 / problem.n_var)
+    rng = np.random.default_rng(seed)
+    state = nsga2.nsga2_init(problem.xl, problem.xu, pop, rng, ops=ops)
+    for _ in range(n_gen):  # the initial population counts as generation 1, as in pymoo
+        X = nsga2.nsga2_ask(state, rng)
+        state = nsga2.nsga2_tell(state, X, problem.evaluate(X))
+    return state
+
+
+@pytest.mark.parametrize("name", ["zdt1", "zdt2", "zdt3"])
+def test_zdt_igd_within_1_5x_of_pymoo(name):
+    problem = get_problem(name)
+    igd = IGD(problem.pareto_front())
+    state = _run_nsga2(problem, seed=3)
+    assert state.n_evals == 100 * 200
+    ours = igd(state.F[state.front()])
+    res = minimize(problem, NSGA2(pop_size=100), ("n_gen", 200), seed=3, verbose=False)
+    theirs = igd(res.F)
+    assert ours <= 1.5 * theirs, (ours, theirs)
+
+
+def test_nsga2_same_seed_same_result_other_seed_differs():
+    problem = get_problem("zdt1")
+    a, b, c = (_run_nsga2(problem, s, n_gen=15, pop=40) for s in (5, 5, 6))
+    np.testing.assert_array_equal(a.X, b.X)
+    np.testing.assert_array_equal(a.F, b.F)
+    assert not np.array_equal(a.X, c.X)
+
+
+def _sphere(X, centre):
+    return ((X - centre) ** 2).sum(axis=1)
+
+
+def _run_ga(seed, n_gen=60, **kw):
+    rng = np.random.default_rng(seed)
+    low, high = -np.ones(6) * 5, np.ones(6) * 5
+    centre = np.array([1.0, -2.0, 0.5, 3.0, -4.0, 0.0])
+    state = ga.ga_init(low, high, 50, rng, **kw)
+    for _ in range(n_gen):
+        X = ga.ga_ask(state, rng)
+        state = ga.ga_tell(state, X, _sphere(X, centre))
+    return state, centre
+
+
+def test_ga_converges_on_sphere_and_is_elitist():
+    rng = np.random.default_rng(0)
+    low, high = -np.ones(6) * 5, np.ones(6) * 5
+    centre = np.array([1.0, -2.0, 0.5, 3.0, -4.0, 0.0])
+    state = ga.ga_init(low, high, 50, rng)
+    best = []
+    for _ in range(80):
+        X = ga.ga_ask(state, rng)
+        assert np.all(X >= low) and np.all(X <= high)
+        state = ga.ga_tell(state, X, _sphere(X, centre))
+        best.append(state.best_f)
+    assert np.all(np.diff(best) <= 0)  # elitism: the best never gets worse
+    assert state.best_f < 0.05
+    np.testing.assert_allclose(state.best_x, centre, atol=0.2)
+    assert np.all(np.diff(state.F) >= 0)  # population kept best first
+
+
+def test_ga_same_seed_same_result_other_seed_differs():
+    a, _ = _run_ga(1, n_gen=10)
+    b, _ = _run_ga(1, n_gen=10)
+    c, _ = _run_ga(2, n_gen=10)
+    np.testing.assert_array_equal(a.X, b.X)
+    assert not np.array_equal(a.X, c.X)
+
+
+def test_seeded_population_contains_seed_and_stays_near():
+    rng = np.random.default_rng(0)
+    low, high = np.zeros(3), np.ones(3) * 10
+    seed = np.array([5.0, 5.0, 5.0])
+    state = ga.ga_init(low, high, 30, rng, seed=seed, seed_sigma=0.1)
+    np.testing.assert_array_equal(state.X[0], seed)
+    assert np.all(np.abs(state.X - seed) < 1.0)
+    with pytest.raises(UsageError):
+        ga.ga_init(low, high, 30, rng, seed=np.zeros(4))
+
+
+def test_operators_respect_bounds_and_crossover_swaps_a_segment():
+    rng = np.random.default_rng(0)
+    A, B = np.zeros((200, 8)), np.ones((200, 8))
+    c1, c2 = ga.two_point_crossover(A, B, 1.0, rng)
+    np.testing.assert_array_equal(c1 + c2, np.ones((200, 8)))  # genes are exchanged, never mixed
+    for row in c1:  # the swapped genes form one contiguous run
+        idx = np.flatnonzero(row)
+        if idx.size:
+            assert idx[-1] - idx[0] + 1 == idx.size
+    low, high = np.zeros(8), np.ones(8)
+    M = ga.gaussian_mutation(np.full((100, 8), 0.5), low, high, 1.0, 2.0, rng)
+    assert np.all(M >= 0) and np.all(M <= 1) and np.any(M == 0) and np.any(M == 1)
+
+
+def test_tournament_prefers_smaller_keys():
+    rng = np.random.default_rng(0)
+    keys = np.arange(10, dtype=float)
+    wins = ga.tournament(keys, 5000, rng, size=2)
+    counts = np.bincount(wins, minlength=10)
+    assert counts[0] > counts[5] > counts[9]
+
+
+def test_switch_to_single_objective_continues_same_population():
+    problem = get_problem("zdt1")
+    state = _run_nsga2(problem, 0, n_gen=5, pop=40)
+    soo = nsga2.to_single_objective(state, 1)
+    assert soo.pop_size == 40 and soo.n_evals == state.n_evals and soo.generation == state.generation
+    np.testing.assert_array_equal(np.sort(soo.F), np.sort(state.F[:, 1]))
+    assert {tuple(x) for x in soo.X} == {tuple(x) for x in state.X}
+    sub = nsga2.select_objectives(state, [0])
+    assert sub.n_obj == 1
+    np.testing.assert_array_equal(sub.rank, nsga2.fast_non_dominated_sort(sub.F))
+    assert np.all(np.diff(sub.F[:, 0]) >= 0)  # one objective: rank order is objective order
+    with pytest.raises(UsageError):
+        nsga2.nsga2_tell(state, state.X, state.F[:, :1])
