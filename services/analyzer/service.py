@@ -35,10 +35,12 @@ def frame_mode(result, camera_names: tuple[str, ...], lost: bool) -> str:
 
 @dataclass(frozen=True)
 class TrackerSettings:
-    """lost_error: a mean objective above this publishes the frame as "lost"."""
+    """lost_error: a mean objective above this publishes the frame as "lost"; depth: search the
+    depth gene tz too (a player is rarely exactly at the rig's nominal distance)."""
 
     lost_error: float = 0.75
     mode: str = "moaam"
+    depth: bool = True
 
 
 class AnalyzerService:
@@ -77,7 +79,8 @@ class AnalyzerService:
 
         gray = [cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) if im.ndim == 3 else im for im in capture.images]
         return track_frame(self.model, gray, self.cameras, prior, rng=self.rng,
-                           settings=self.track_settings, mode=self.settings.mode, tables=self.tables)
+                           settings=self.track_settings, mode=self.settings.mode, tables=self.tables,
+                           depth=self.settings.depth)
 
     def frame(self, seq: int, capture: Capture, result) -> Frame:
         lost = not np.isfinite(result.error) or result.error > self.settings.lost_error
