@@ -1,6 +1,8 @@
 # Two entry points: `make demo` (the main job) and `make test` (the suite).
 # Each creates .venv and installs what is missing; a second run reuses it.
 SHELL := /bin/bash
+# Small matrices everywhere: one BLAS thread is faster than two fighting over two cores.
+export OPENBLAS_NUM_THREADS ?= 1
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python

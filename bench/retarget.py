@@ -20,6 +20,7 @@ from facecast.errors import UsageError
 
 DEFAULT_VARIANT = ("hull", "truth", "pcr")
 ALT_SELECTOR = "maxvol"
+PERF_STRIDE = 10
 
 
 @dataclass(frozen=True)
@@ -40,9 +41,19 @@ class RetargetBench:
 
 
 def _errors(am, atm, CG: np.ndarray, V_true: np.ndarray) -> np.ndarray:
-    """(n_frames, n_vertices) vertex distances / D_eye."""
-    V = am.vertex_map.vertices(atm.apply(CG))
+    """(n_frames, n_vertices) vertex distances / D_eye; atm None: CG already holds C_A."""
+    V = am.vertex_map.vertices(CG if atm is None else atm.apply(CG))
     return np.linalg.norm(V - V_true, axis=-1) / am.d_eye
+
+
+def _oracle_CA(avatar, am, w_true: np.ndarray) -> np.ndarray:
+    """C_A (n_frames, n) of the avatar's own frontal renders of the true expressions."""
+    from enroll.database import frontal_camera, frontal_sample, model_params
+
+    cam = frontal_camera(avatar.landmarks(np.zeros(w_true.shape[1])), 128)
+    shapes = np.stack([avatar.landmarks(w) for w in w_true])
+    samples = [frontal_sample(avatar.mesh(w), s, cam) for w, s in zip(w_true, shapes, strict=True)]
+    return model_params(am.model, shapes, [im for im, _ in samples], np.stack([lm for _, lm in samples]))
 
 
 def _stats(err: np.ndarray) -> dict:
@@ -52,8 +63,7 @@ def _stats(err: np.ndarray) -> dict:
 
 def main(cfg: RetargetBench) -> dict:
     """Run the benchmark -> the JSON-able result (and the picture strip when cfg.strip is set)."""
-    from facecast.studio.avatars import AVATAR_NAMES, make_avatar
-
+    from enroll.avatar import studio_avatar
     from enroll.database import default_cache_dir
     from enroll.enrolment import (
         EnrolSettings,
@@ -66,6 +76,7 @@ def main(cfg: RetargetBench) -> dict:
     )
     from enroll.gamer import build_gamer_database, from_truth, gamer_params, imitate, synthetic_capture
     from facecast.retarget.atm import atm_apply_us
+    from facecast.studio.avatars import AVATAR_NAMES
     from facecast.studio.expressions import expression_trajectory
 
     t0 = time.perf_counter()
@@ -84,7 +95,9 @@ def main(cfg: RetargetBench) -> dict:
 
     # Held-out performance: intended expressions w_true, shown in the gamer's own way.
     prng = np.random.default_rng([cfg.seed, 901])
-    w_true = np.asarray(expression_trajectory(cfg.frames, prng), dtype=np.float64)
+    # Every PERF_STRIDE-th frame of a longer trajectory, so the frames cover many expressions, not one.
+    w_true = np.asarray(expression_trajectory(cfg.frames * PERF_STRIDE, prng), dtype=np.float64)
+    w_true = w_true[::PERF_STRIDE]
     perf = [synthetic_capture(head, imitate(style, w, prng), cameras, prng) for w in w_true]
 
     out: dict = {"k": cfg.k, "hdb_frames": cfg.hdb_frames, "frames": cfg.frames, "seed": cfg.seed,
@@ -116,7 +129,7 @@ def main(cfg: RetargetBench) -> dict:
     fit_CG = {}
     if cfg.fit_frames:
         from enroll.gamer import gray
-        from facecast.fit import fit_frame
+        from facecast.fit.fitter import fit_frame
 
         gdb, _ = gamer[("hull", "truth")]
         frng = np.random.default_rng([cfg.seed, 903])
@@ -128,7 +141,7 @@ def main(cfg: RetargetBench) -> dict:
 
     apply_us = None
     for n in names:
-        avatar = make_avatar(n)
+        avatar = studio_avatar(n)
         V_true = np.stack([avatar.vertices(w) for w in w_true])
         res: dict = {"variants": {}}
         for selector in ("hull", ALT_SELECTOR):
@@ -154,7 +167,13 @@ def main(cfg: RetargetBench) -> dict:
                             res["fit"] = _stats(_errors(am, atm, fit_CG, V_true[:cfg.fit_frames]))
                         if cfg.strip is not None and n == names[0]:
                             _strip(cfg.strip, perf, avatar, am, atm, CG, w_true)
-        res["d_eye_m"] = gamer[("hull", "avatar", n)].d_eye
+        am = gamer[("hull", "avatar", n)]
+        res["d_eye_m"] = am.d_eye
+        # Baselines: the avatar left neutral, and the floor set by the avatar's own model (C_A measured
+        # on the avatar's renders of the true expressions, then the vertex map).
+        neutral = avatar.vertices(np.zeros(w_true.shape[1]))
+        res["neutral"] = _stats(np.linalg.norm(neutral[None] - V_true, axis=-1) / am.d_eye)
+        res["oracle"] = _stats(_errors(am, None, _oracle_CA(avatar, am, w_true), V_true))
         out["avatars"][n] = res
     out["atm_apply_us"] = apply_us
     out["goal_err_mean"] = 0.05

@@ -226,6 +226,10 @@ def _decode_range(value: Any, what: str, max_k: int) -> QuantRange:
         raise ProtocolError("length", f"{what} bits: wrong number of bytes")
     k = len(bits_blob)
     lo, hi = _f8(value[0], k, f"{what} lo"), _f8(value[1], k, f"{what} hi")
+    with np.errstate(over="ignore", invalid="ignore"):
+        span = hi - lo
+    if not np.all(np.isfinite(span)):  # dequantising every frame would overflow to inf / NaN
+        raise ProtocolError("range", f"{what} range is wider than a float64 can hold")
     bits = np.frombuffer(bits_blob, "u1").astype(np.int64)
     return QuantRange(lo, hi, bits)
 

@@ -24,6 +24,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import types
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -69,6 +70,9 @@ class SecureSetup:
     renderers: tuple[str, ...]
     passwords: Mapping[str, str] = field(repr=False)
     ca_certificate: Path | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "passwords", types.MappingProxyType(dict(self.passwords)))
 
     @property
     def router_config(self) -> Path:
