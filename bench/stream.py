@@ -63,8 +63,9 @@ def bench_profile(player: str, n_aus: int, rng: np.random.Generator):
 
 
 def _players_main(endpoint: str, session: str, k: int, n_aus: int, rate: float, seconds: float,
-                  ready, go, seed: int) -> None:
-    """Child process: k players publishing for ``seconds`` at ``rate`` Hz."""
+                  ready, go, seed: int, sent=None) -> None:
+    """Child process: k players publishing for ``seconds`` at ``rate`` Hz; ``sent`` (a shared
+    counter, optional) counts the frames put."""
     from protocol.codec import encode_frame, encode_profile
     from protocol.keys import frame_key, online_key, profile_key
     from protocol.messages import Frame
@@ -93,6 +94,8 @@ def _players_main(endpoint: str, session: str, k: int, n_aus: int, rate: float, 
                           appearance=np.clip(c[j], -3, 3), fit_error=0.1)
             bus.put(frame_key(session, name), encode_frame(frame, ranges))
         n += 1
+        if sent is not None:
+            sent.value = n * k
         delay = start + n / rate - time.monotonic()
         if delay > 0:
             time.sleep(delay)
@@ -101,16 +104,24 @@ def _players_main(endpoint: str, session: str, k: int, n_aus: int, rate: float, 
         b.__exit__(None, None, None)
 
 
-def run_one(k: int, seconds: float, rate: float, size: tuple[int, int], seed: int) -> dict:
+@dataclass
+class World:
+    """A router thread and a child process of players, as started by :func:`start_world`."""
+
+    endpoint: str
+    avatar: StudioAvatar
+    stop_router: threading.Event
+    router: threading.Thread
+    child: object
+    go: object
+    sent: object
+
+
+def start_world(k: int, rate: float, seconds: float, seed: int) -> World:
+    """Start a router on a free loopback port and k players (waiting for ``world.go``)."""
     import socket
 
-    from protocol.codec import encode_frame
-    from protocol.messages import Frame
-    from services.renderer.draw import AvatarDrawer
-    from services.renderer.playout import PlayoutConfig
-    from services.renderer.service import RendererConfig, RendererService
     from services.router import router_config, run_router
-    from services.transport import ZenohBus, zenoh_config
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -124,22 +135,65 @@ def run_one(k: int, seconds: float, rate: float, size: tuple[int, int], seed: in
     if not up.wait(20):
         raise UsageError("the benchmark's router did not start")
     avatar = studio_avatar()
-    n_aus = avatar.vertex_map.n_params
     ctx = mp.get_context("spawn")
-    ready, go = ctx.Event(), ctx.Event()
-    child = ctx.Process(target=_players_main, args=(endpoint, "bench", k, n_aus, rate, seconds,
-                                                    ready, go, seed), daemon=True)
+    ready, go, sent = ctx.Event(), ctx.Event(), ctx.Value("l", 0)
+    child = ctx.Process(target=_players_main, args=(endpoint, "bench", k, avatar.vertex_map.n_params,
+                                                    rate, seconds, ready, go, seed, sent), daemon=True)
     child.start()
+    world = World(endpoint, avatar, stop_router, router, child, go, sent)
+    if not ready.wait(60):
+        stop_world(world)
+        raise UsageError("the benchmark's players did not start")
+    return world
+
+
+def stop_world(world: World) -> None:
+    world.child.join(30)
+    if world.child.is_alive():
+        world.child.kill()
+    world.stop_router.set()
+    world.router.join(10)
+
+
+def renderer_service(world: World, size: tuple[int, int]):
+    """A context manager yielding a RendererService on its own session in ``world``."""
+    import contextlib
+
+    from services.renderer.draw import AvatarDrawer
+    from services.renderer.playout import PlayoutConfig
+    from services.renderer.service import RendererConfig, RendererService
+    from services.transport import ZenohBus, zenoh_config
+
+    @contextlib.contextmanager
+    def cm():
+        conf = zenoh_config(connect=[world.endpoint], mode="client", connect_timeout=10.0)
+        with ZenohBus.open(conf) as bus:
+            service = RendererService(bus, RendererConfig(session="bench", playout=PlayoutConfig(
+                delay=0.0, max_extrapolation=0.1)), {"cartoon": world.avatar}, AvatarDrawer(*size))
+            try:
+                yield service
+            finally:
+                service.close()
+
+    return cm()
+
+
+def frame_bytes(n_aus: int) -> int:
+    from protocol.codec import encode_frame
+    from protocol.messages import Frame
+
+    profile = bench_profile("p00", n_aus, np.random.default_rng(0))
+    return len(encode_frame(Frame(seq=123456, capture_time=time.time(), pose=np.zeros(6),
+                                  appearance=np.zeros(N_APPEARANCE), fit_error=0.5), profile.ranges))
+
+
+def run_one(k: int, seconds: float, rate: float, size: tuple[int, int], seed: int) -> dict:
+    world = start_world(k, rate, seconds, seed)
     latencies, drawn_per_player = [], {}
     first_seen: set[tuple[str, int]] = set()
     try:
-        if not ready.wait(60):
-            raise UsageError("the benchmark's players did not start")
-        conf = zenoh_config(connect=[endpoint], mode="client", connect_timeout=10.0)
-        with ZenohBus.open(conf) as bus:
-            service = RendererService(bus, RendererConfig(session="bench", playout=PlayoutConfig(
-                delay=0.0, max_extrapolation=0.1)), {"cartoon": avatar}, AvatarDrawer(*size))
-            go.set()
+        with renderer_service(world, size) as service:
+            world.go.set()
             start = time.monotonic()
             while time.monotonic() - start < seconds + 0.5:
                 for d in service.step():
@@ -149,24 +203,17 @@ def run_one(k: int, seconds: float, rate: float, size: tuple[int, int], seed: in
                         latencies.append(d.drawn_at - d.capture_time)
                 time.sleep(0.001)
             stats = service.stats()
-            service.close()
     finally:
-        child.join(30)
-        if child.is_alive():
-            child.kill()
-        stop_router.set()
-        router.join(10)
-    profile = bench_profile("p00", n_aus, np.random.default_rng(0))
-    payload = encode_frame(Frame(seq=123456, capture_time=time.time(), pose=np.zeros(6),
-                                 appearance=np.zeros(N_APPEARANCE), fit_error=0.5), profile.ranges)
+        stop_world(world)
     lat = np.array(latencies) * 1000.0
     fps = [n / seconds for n in drawn_per_player.values()]
-    return {"players": k, "bytes_per_frame": len(payload),
+    return {"players": k, "bytes_per_frame": frame_bytes(world.avatar.vertex_map.n_params),
             "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
             "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
             "fps_per_player_median": float(np.median(fps)) if fps else 0.0,
             "fps_total": float(sum(fps)), "players_drawn": len(drawn_per_player),
-            "frames_received": stats["counts"]["frames"], "rejected": stats["rejected"]}
+            "frames_sent": int(world.sent.value), "frames_received": stats["counts"]["frames"],
+            "rejected": stats["rejected"]}
 
 
 def stream(parser):

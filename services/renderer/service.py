@@ -202,7 +202,9 @@ class RendererService:
         return out
 
     def stats(self) -> dict:
+        inbox = self._frames.inbox
         return {"counts": dict(self.counts), "playout": self.playout.counts(),
+                "inbox": {"dropped": inbox.dropped, "oversize": inbox.oversize},
                 "rejected": self.rejects.counts,
                 "players": {n: {"avatar": p.avatar, "drawn": p.drawn, "problem": p.problem}
                             for n, p in self.players.items()}}
