@@ -22,6 +22,7 @@ import json
 import os
 import tempfile
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -110,8 +111,15 @@ def load_arrays(path: str | os.PathLike, kind: str, schema_version: int = 1
             bad = zf.testzip()
             if bad is not None:
                 raise _fail(path, f"member {bad} is corrupted (CRC mismatch)")
-    except zipfile.BadZipFile as exc:
-        raise _fail(path, f"not a complete model file ({exc}); it may be truncated — rebuild it") from None
+            for info in infos:
+                _check_npy_header(path, zf, info)
+    except ModelFileError:
+        raise
+    except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, RuntimeError,
+            ValueError) as exc:
+        # zipfile reports damaged headers and deflate streams with all of these.
+        raise _fail(path, f"not a complete model file ({type(exc).__name__}: {exc}); it may be "
+                          "truncated or damaged — rebuild it") from None
     except OSError as exc:
         raise _fail(path, f"cannot be read ({exc})") from None
     expected = {n[:-4] for n in names if n.endswith(".npy")}
@@ -147,9 +155,34 @@ def load_arrays(path: str | os.PathLike, kind: str, schema_version: int = 1
         # numpy refuses pickled/object arrays and oversized headers with ValueError.
         raise _fail(path, f"refused ({exc})") from None
     except (OSError, EOFError, KeyError, zipfile.BadZipFile, UnicodeDecodeError,
-            json.JSONDecodeError, TypeError) as exc:
+            json.JSONDecodeError, TypeError, zlib.error, NotImplementedError, RuntimeError,
+            MemoryError) as exc:
         raise _fail(path, f"unreadable or malformed ({type(exc).__name__}: {exc})") from None
     return raw, manifest["meta"]
+
+
+def _check_npy_header(path: Path, zf: zipfile.ZipFile, info: zipfile.ZipInfo) -> None:
+    """Refuse a member whose .npy header claims more data than the member holds, before numpy
+    allocates anything for it."""
+    if not info.filename.endswith(".npy"):
+        return
+    with zf.open(info) as f:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            shape, _fortran, dtype = np.lib.format.read_array_header_1_0(
+                f, max_header_size=MAX_HEADER_SIZE)
+        elif version in ((2, 0), (3, 0)):
+            shape, _fortran, dtype = np.lib.format.read_array_header_2_0(
+                f, max_header_size=MAX_HEADER_SIZE)
+        else:
+            raise _fail(path, f"member {info.filename} has an unknown .npy version {version}")
+        header_len = f.tell()
+    if dtype.hasobject:
+        raise _fail(path, f"member {info.filename} holds Python objects (pickle); refused")
+    n_bytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    if n_bytes != info.file_size - header_len:
+        raise _fail(path, f"member {info.filename}'s header claims {n_bytes} bytes but "
+                          f"{info.file_size - header_len} are stored; the file was damaged")
 
 
 def _check_manifest(path: Path, manifest: dict, kind: str, schema_version: int, members: set[str]) -> None:
