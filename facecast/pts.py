@@ -17,11 +17,11 @@ so :func:`read_pts` subtracts 1 and :func:`write_pts` adds 1 back.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from . import atomic
 from .errors import DataError
 
 
@@ -103,13 +103,4 @@ def write_pts(path: str | os.PathLike, points: np.ndarray) -> None:
     """
     path = Path(path)
     text = format_pts(points)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic.write_text(path, text)

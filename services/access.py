@@ -31,6 +31,7 @@ from pathlib import Path
 
 import zenoh
 
+from facecast import atomic
 from facecast.errors import DataError, UsageError
 from protocol import ProtocolError, validate_id
 from protocol.keys import ROOT
@@ -147,17 +148,7 @@ def access_rules(session: str, players: Sequence[str], renderers: Sequence[str])
 
 def _write_private(path: Path, data: bytes, mode: int = 0o600) -> None:
     """Write ``data`` to ``path`` atomically, the file never readable by others, not even briefly."""
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", dir=path.parent)
-    try:
-        os.fchmod(fd, mode)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic.write_bytes(path, data, perms=mode)
 
 
 def tls_available() -> bool:

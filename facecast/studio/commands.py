@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .. import atomic
 from ..errors import RenderError, UsageError
 from ..geometry import Camera
 from ..progress import Progress
@@ -42,12 +43,9 @@ def _atomic_png(path: Path, rgb: np.ndarray) -> None:
     if not ok:
         raise RenderError(f"could not encode {path}")
     _writable_parent(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        tmp.write_bytes(data.tobytes())
-        os.replace(tmp, path)
+        atomic.write_bytes(path, data.tobytes())
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
         raise UsageError(f"cannot write {path} ({exc.strerror})") from exc
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .. import atomic
 from ..errors import DataError, UsageError
 from ..geometry import Camera, euler_to_matrix
 from ..progress import Progress
@@ -302,14 +303,7 @@ def plan(options: DatasetOptions, studio: StudioModels) -> list[FrameSpec]:
 # ---------------------------------------------------------------- writing
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    atomic.write_bytes(path, data)
 
 
 def _atomic_json(path: Path, obj) -> None:

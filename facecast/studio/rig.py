@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import atomic
 from ..errors import DataError, UsageError
 from ..geometry import Camera
 
@@ -75,12 +76,9 @@ class Rig:
 def save_rig(rig: Rig, path: str | os.PathLike) -> None:
     """Write ``rig`` as JSON (atomically: a temporary file in the same folder, then a rename)."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
-        tmp.write_text(json.dumps(rig.to_dict(), indent=1))
-        os.replace(tmp, path)
+        atomic.write_text(path, json.dumps(rig.to_dict(), indent=1))
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
         raise UsageError(f"cannot write rig file {path}: {exc.strerror}") from exc
 
 
