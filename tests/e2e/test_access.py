@@ -2,7 +2,6 @@
 
 import json
 import signal
-import socket
 import stat
 import subprocess
 import sys
@@ -10,6 +9,7 @@ import threading
 import time
 
 import pytest
+from e2e_helpers import free_port, wait_for
 
 from facecast.errors import DataError, NetworkError, UsageError
 from protocol import frame_key, online_key, parse_key, pattern, profile_key
@@ -29,22 +29,6 @@ pytestmark = pytest.mark.e2e
 SESSION = "match1"
 PLAYERS = ("alice", "bob")
 RENDERERS = ("view", "view2")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(predicate, timeout=10.0, step=0.02):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(step)
-    return predicate()
 
 
 class Router:

@@ -1,7 +1,6 @@
 """Over a real zenoh router on loopback: frames in order, the profile by query, liveliness."""
 
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -9,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+from e2e_helpers import free_port, wait_for
 
 from facecast.errors import NetworkError
 from protocol import (
@@ -36,24 +36,8 @@ M = 24
 RANGES = Ranges.build(-np.ones(6), np.ones(6), -3 * np.ones(M), 3 * np.ones(M))
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def client(endpoint):
     return ZenohBus.open(zenoh_config(connect=[endpoint], mode="client"))
-
-
-def wait_for(predicate, timeout=10.0, step=0.02):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(step)
-    return predicate()
 
 
 def start_router_process(endpoint):
