@@ -141,6 +141,26 @@ def retarget_error(cache: Path, analyzed: list[dict], avatar_name: str) -> float
     return float(np.mean(errs)) if errs else None
 
 
+def quantisation_vs_noise(cache: Path, analyzed: list[dict]) -> dict:
+    """The worst-case quantisation error of C_G against the fitting noise.
+
+    The noise of each parameter is estimated from the fitted sequence itself: the second
+    difference of a smooth trajectory is small, so for white fitting noise of standard deviation
+    σ it has standard deviation σ·√6.
+    """
+    from enroll.profile import load_profile
+    from protocol.quantize import worst_case_error
+
+    q = load_profile(cache / "profiles", PLAYER).ranges.appearance
+    quant = worst_case_error(q.lo, q.hi, q.bits)
+    C = np.array([e["C"] for e in analyzed])
+    if len(C) < 4:
+        return {}
+    noise = np.std(np.diff(C, n=2, axis=0), axis=0) / np.sqrt(6.0)
+    return {"quant_error_max": float(quant.max()), "fit_noise_std_median": float(np.median(noise)),
+            "quant_over_noise_max": float(np.max(quant / np.maximum(noise, 1e-12)))}
+
+
 def demo(parser: argparse.ArgumentParser):
     parser.add_argument("--out", type=Path, default=Path("demo"),
                         help="folder for demo.mp4 and summary.json (default demo)")
@@ -218,6 +238,7 @@ def demo(parser: argparse.ArgumentParser):
             "retarget_err_mean": retarget_error(cache, analyzed, args.avatar),
             "fit_ms_median": a_stats["fit_ms_median"], "modes": a_stats["modes"],
             "rendered": len(drawn), "video_frames": n, "avatar": args.avatar,
+            **quantisation_vs_noise(cache, analyzed),
         }
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
         print(json.dumps(summary, indent=2))
