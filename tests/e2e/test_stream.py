@@ -4,10 +4,11 @@ process -> avatar frames, with C_A equal to the ATM of the analyzer's C_G within
 from __future__ import annotations
 
 import json
+import urllib.request
 
 import numpy as np
 import pytest
-from e2e_helpers import facecast_process, stop_process, wait_for
+from e2e_helpers import facecast_process, free_port, stop_process, wait_for
 
 pytestmark = pytest.mark.e2e
 
@@ -27,16 +28,28 @@ def _closest_on_segment(x, a, b):
 def test_synthetic_gamer_streams_to_a_renderer(tmp_path, router_endpoint, enrolled):
     avatars_dir, profiles_dir, profile = enrolled
     out = tmp_path / "out"
+    http = f"127.0.0.1:{free_port()}"
     renderer = facecast_process(
         "renderer", "--connect", router_endpoint, "--session", "s1", "--avatars-dir",
         str(avatars_dir), "--out", str(out), "--frame-log", str(tmp_path / "drawn.jsonl"),
         "--stats", str(tmp_path / "renderer.json"), "--idle-exit", "3", "--duration", "240",
-        "--size", "320x240")
+        "--size", "320x240", "--http", http)
     analyzer = facecast_process(
         "analyzer", "--connect", router_endpoint, "--session", "s1", "--player", "gamer1",
         "--profiles", str(profiles_dir), "--synthetic", "--frames", "16", "--fps", "10",
         "--record", str(tmp_path / "rec"), "--stats", str(tmp_path / "analyzer.json"))
+    def live_view_shows_the_player():
+        try:
+            with urllib.request.urlopen(f"http://{http}/status.json", timeout=2) as r:
+                players = json.loads(r.read())["players"]
+            with urllib.request.urlopen(f"http://{http}/frame.jpg", timeout=2) as r:
+                jpeg = r.read()
+        except OSError:
+            return False
+        return "gamer1" in players and jpeg[:2] == b"\xff\xd8"
+
     try:
+        assert wait_for(live_view_shows_the_player, timeout=240, step=0.2)
         a_out, a_err = analyzer.communicate(timeout=300)
         assert analyzer.returncode == 0, a_err
         r_done = wait_for(lambda: renderer.poll() is not None, timeout=60)
