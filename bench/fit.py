@@ -39,6 +39,8 @@ class FitBenchOptions:
     soaam_budget: int | None = None
     gamer_frames: int = 100
     depth: bool = True
+    init: str = "coarse"
+    detrend: bool = True
     work: str = ".cache/bench-fit"
     out: str | None = None
 
@@ -166,10 +168,11 @@ def main(o: FitBenchOptions) -> dict:
         norm = _frontal_d_eye(centre)
         yaw = float(np.degrees(centre.yaw))
         res_m = fit_frame(model, [imgs[0], imgs[2]], [left.camera, right.camera], rng=rng, mode="moaam",
-                          budget_warps=o.budget, tables=tables, depth=o.depth)
+                          budget_warps=o.budget, tables=tables, depth=o.depth, init=o.init,
+                          detrend=o.detrend)
         pred_m = project_result(tables, res_m, centre.camera)
         res_s = fit_frame(model, [imgs[1]], [centre.camera], rng=rng, mode="soaam",
-                          budget_warps=soaam_budget, tables=tables)
+                          budget_warps=soaam_budget, tables=tables, init=o.init, detrend=o.detrend)
         pred_s = res_s.landmarks[0]
         for key, res, pred in (("moaam", res_m, pred_m), ("soaam", res_s, pred_s)):
             gm, gx = metrics.gte(pred, truth, norm)
@@ -282,6 +285,10 @@ def fit(parser: argparse.ArgumentParser):
     parser.add_argument("--no-depth", dest="depth", action="store_false",
                         help="MOAAM without the depth gene tz (the paper's 6 pose genes); studio heads turn "
                              "about the neck, so their faces move in depth")
+    parser.add_argument("--init", default="coarse", choices=("coarse", "box"),
+                        help="generic start: the coarse stereo template search, or uniform in the search box")
+    parser.add_argument("--no-detrend", dest="detrend", action="store_false",
+                        help="z-scored textures in the objective instead of removing a shading plane")
     parser.add_argument("--work", default=".cache/bench-fit", help="dataset and model cache folder")
     parser.add_argument("--out", default=None, help="folder for the PNGs (default: next to --json)")
 

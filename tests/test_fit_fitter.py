@@ -48,17 +48,32 @@ def test_locate_face_and_search_box_contain_the_truth(model, rig):
     np.testing.assert_allclose(xy, [[0.03, -0.02]], atol=1e-9)
 
 
+def _turned(model, rig, yaw_deg, xy, seed):
+    """A frame whose head turns about the neck (the coarse start's depth prior): the face centroid in
+    front of a pivot on z = 0. Returns (frame, centroid (3,))."""
+    from facecast.fit.coarse import face_offset
+    from facecast.geometry import Camera
+
+    yaw = np.radians(yaw_deg)
+    c = np.array([xy[0], xy[1], 0.0]) + face_offset(yaw)
+    moved = [Camera(K=k.K, R=k.R, t=k.t + k.R @ np.array([0.0, 0.0, c[2]]), width=k.width, height=k.height)
+             for k in rig.cameras]
+    rng = np.random.default_rng(seed)
+    P = np.array([0.05, yaw, -0.03, c[0], c[1], 1.03])
+    return render_instance(model, model.sample_params(rng, 1, 0.6)[0], P, moved, rng), c
+
+
 def test_moaam_stereo_fit_converges_to_truth(model, tables, rig):
-    frame = _frame(model, rig, 15.0, 4)
+    frame, c = _turned(model, rig, 15.0, (0.01, -0.008), 4)
     stereo = [rig.cameras[0], rig.cameras[2]]
     res = fitter.fit_frame(model, [frame.images[0], frame.images[2]], stereo, rng=np.random.default_rng(0),
                            budget_warps=3200, tables=tables)
     assert res.mode == "moaam" and res.warps <= 3200 + 2
     g_mean, g_max = metrics.gte(res.landmarks, frame.landmarks[[0, 2]])
     assert np.all(g_mean < 0.1) and np.all(g_max < 0.2), (g_mean, g_max)
-    assert abs(res.P[1] - frame.P[1]) < np.radians(6.0)
+    assert abs(res.P[1] - frame.P[1]) < np.radians(6.0) and abs(res.tz - c[2]) < 0.02
     # the result projected into the centre camera (the paper's comparison)
-    centre = model.project(model.shape(res.C), res.P, rig.cameras[1])
+    centre = fitter.project_result(tables, res, rig.cameras[1])
     assert metrics.gte(centre, frame.landmarks[1])[0] < 0.1
     assert res.landmarks.shape == (2, 68, 2) and res.visible.shape == (2, 68) and res.visible.any()
 
@@ -96,7 +111,7 @@ def test_tracking_follows_a_small_motion_with_a_small_budget(model, tables, rig)
     stereo = [rig.cameras[0], rig.cameras[2]]
     first = _frame(model, rig, 5.0, 8)
     prior = fitter.fit_frame(model, [first.images[0], first.images[2]], stereo, rng=np.random.default_rng(3),
-                             budget_warps=3200, tables=tables)
+                             budget_warps=3200, tables=tables, init="box")
     rng = np.random.default_rng(8)
     P2 = first.P + np.array([0.02, np.radians(4.0), 0.0, 0.004, -0.003, 0.0])
     second = render_instance(model, first.C, P2, rig.cameras, rng)
@@ -109,9 +124,9 @@ def test_tracking_follows_a_small_motion_with_a_small_budget(model, tables, rig)
 
 def test_tracker_reinitialises_when_lost(model, tables, rig):
     stereo = [rig.cameras[0], rig.cameras[2]]
-    frame = _frame(model, rig, 0.0, 9)
+    frame, c = _turned(model, rig, 0.0, (0.0, 0.0), 9)
     imgs = [frame.images[0], frame.images[2]]
-    far = np.concatenate([frame.C, frame.P + np.array([0, 0, 0, 0.06, 0.05, 0])])
+    far = np.concatenate([frame.C, frame.P + np.array([0, 0, 0, 0.06, 0.05, 0]), [c[2]]])
     lost = fitter.fit_frame(model, imgs, stereo, rng=np.random.default_rng(5), budget_warps=200, pop_size=50,
                             box=fitter.SearchBox(far - 1e-3, far + 1e-3), tables=tables)
     assert lost.error > tracker.TrackSettings().lost_error

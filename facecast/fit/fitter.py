@@ -2,10 +2,15 @@
 (paper sec. 4), driven through the optimisers' ask/tell interface and counted in warps.
 
 Chromosome ``[C..., P...]``: C within ±3σ of the model, P = [θx, θy, θz, tx, ty, s] (optionally a
-7th gene, the head's depth tz) within a search box in the rig frame (see :func:`search_box`). The
-search box comes from a face detector where one works: OpenCV's bundled Haar cascade when the
-installed OpenCV ships it, else :func:`locate_face` (the model's mean texture correlated over the
-image), else the whole image.
+7th gene, the head's depth tz) within a search box in the rig frame (see :func:`search_box`).
+
+A generic fit (no prior) starts by default from :func:`facecast.fit.coarse.coarse_search`: the mean
+face drawn at several yaws and pitches, matched in all cameras jointly, gives a pose (with tz from a
+head turning about the neck), and the optimiser searches a small box around it. The search compares
+high-passed textures (:func:`highpass_tables`), which ignore the shading that a weak generic model
+otherwise matches to any smooth skin or background. ``init="box"`` keeps the older start: uniform in
+a box from a face detector (OpenCV's Haar cascade when the installed OpenCV ships it, else
+:func:`locate_face`), else the whole image.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from .switch import YAW_GENE, decide
 MODES = ("moaam", "soaam")
 # Default pose ranges of the generic search (radians; scale relative to the model's life size).
 PITCH_RANGE = np.radians(25.0)
-YAW_RANGE = np.radians(75.0)
+YAW_RANGE = np.radians(90.0)  # the studio sweeps ±90°: profiles stay inside the box
 ROLL_RANGE = np.radians(25.0)
 SCALE_RANGE = (0.8, 1.25)
 # The optional depth gene tz (metres along world z): where the face sits in front of / behind the rig's
@@ -41,6 +46,18 @@ FIT_OPS = ga.Operators(crossover_prob=0.9, mutation_prob=0.25, mutation_sigma=0.
 SIGMA_START, SIGMA_END = 0.15, 0.01
 # The first population starts near the mean face: C ~ N(0, (INIT_C_SIGMAS·σ)^2), the pose uniform in the box.
 INIT_C_SIGMAS = 0.5
+INITS = ("coarse", "box")
+# After the coarse search (init "coarse"): the search box's half-widths around its pose
+# [θx, θy, θz, tx, ty, s, tz] and the spread of the seeded population (radians, metres, scale).
+COARSE_BOX = (0.35, np.radians(20.0), 0.35, 0.025, 0.025, 0.2, 0.025)
+COARSE_SEED = (0.08, np.radians(7.0), 0.08, 0.006, 0.006, 0.05, 0.006)
+# The coarse search's best few yaws are each probed with COARSE_PROBES chromosomes (counted warps);
+# the fit goes on around the best probe.
+# Generic fits compare high-passed textures (see highpass_tables): the Gaussian's sigma in reference-frame
+# pixels (about 1 cm on a life-size face for the default 64-pixel frame).
+HIGHPASS_SIGMA = 4.5
+COARSE_CANDIDATES = 1  # 3 (the search objective choosing among them) measured worse
+COARSE_PROBES = 16
 
 
 @dataclass(frozen=True, eq=False)
@@ -279,7 +296,8 @@ def fit_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], *,
               box: SearchBox | None = None, prior: FitResult | None = None, seed_sigma=None,
               switch_after: int | None = None, ops: ga.Operators = FIT_OPS,
               tables: KernelTables | None = None, min_visible: float = 0.15, refine: bool = False,
-              kernel: str = "numba", depth: bool = False) -> FitResult:
+              kernel: str = "numba", depth: bool = False, init: str = "coarse",
+              detrend: bool = True, highpass: float | str | None = "auto") -> FitResult:
     """Fit the model to one synchronised frame.
 
     images: one (H, W) uint8 grayscale image per camera; cameras: calibrated, in the rig frame.
@@ -293,6 +311,14 @@ def fit_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], *,
     its warps are counted). ``tables`` may pass precomputed :class:`KernelTables` of ``model``.
     depth: also search the head's depth tz as a 7th pose gene (needs two or more cameras to be
     observable; off by default, the paper's pose); a given ``box`` decides by its size.
+    init (generic fits, no ``box`` and no ``prior``): "coarse" starts from :func:`coarse.coarse_search`
+    (the mean face matched at several yaws in all cameras jointly; no warps) and searches a small box
+    around it, with the depth gene set from its pivot model (so ``depth`` is implied); "box" seeds
+    the population uniformly in the detector's or the whole image's box (the previous behaviour).
+    detrend: the objective's shading-plane removal (see :func:`objective.camera_errors`).
+    highpass: the search compares high-passed textures (sigma in reference-frame pixels, see
+    :func:`highpass_tables`); "auto": HIGHPASS_SIGMA for generic fits (no ``prior``), None for tracked
+    ones. The reported ``errors`` are always those of the plain objective, comparable between fits.
     """
     t0 = time.perf_counter()
     if mode not in MODES:
@@ -301,11 +327,27 @@ def fit_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], *,
     images = [np.asarray(im) for im in images]
     if len(images) != len(cameras) or not cameras:
         raise UsageError(f"give one image per camera: {len(images)} images for {len(cameras)} cameras")
+    if init not in INITS:
+        raise UsageError(f"init must be one of {INITS}, got {init!r}")
     tables = KernelTables.from_model(model) if tables is None else tables
     n_c = tables.n_params
-    if box is None:
-        box = search_box(model, cameras, images, depth=depth)
+    raw_images = images
     images = [np.ascontiguousarray(im, dtype=np.float32) for im in images]  # converted once, not per call
+    if highpass == "auto":
+        highpass = HIGHPASS_SIGMA if prior is None else None
+    if highpass is not None:
+        search_tables = highpass_tables(model, tables, float(highpass))
+        search_images = [highpass_image(im, cam, model, float(highpass)) for im, cam in zip(images, cameras,
+                                                                                               strict=True)]
+    else:
+        search_tables, search_images = tables, images
+    coarse_x = None
+    warps = 0
+    if box is None and prior is None and init == "coarse":
+        coarse_x, box, seed_sigma, warps = _coarse_start(model, tables, raw_images, cameras, rng, min_visible,
+                                                         kernel, detrend, search_tables, search_images)
+    if box is None:
+        box = search_box(model, cameras, raw_images, depth=depth)
     if box.low.size not in (n_c + 6, n_c + 7):
         raise UsageError(f"the search box has {box.low.size} genes, the model needs {n_c + 6} "
                          f"(or {n_c + 7} with the depth gene)")
@@ -313,7 +355,9 @@ def fit_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], *,
     budget = 1600 * len(cameras) if budget_warps is None else int(budget_warps)
     if budget < pop_size:
         raise UsageError(f"a budget of {budget} warps cannot evaluate one population of {pop_size}")
-    if prior is None:
+    if coarse_x is not None:
+        seed = np.clip(coarse_x, box.low, box.high)
+    elif prior is None:
         seed = _generic_population(box, n_c, pop_size, np.asarray(model.c_std, dtype=np.float64), rng)
         seed_sigma = None
     else:
@@ -328,7 +372,6 @@ def fit_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], *,
     active = tuple(range(len(cameras)))
     multi = mode == "moaam" and len(cameras) > 1
     region = "R1"
-    warps = 0
     history: list[float] = []
     if multi:
         state = nsga2.nsga2_init(box.low, box.high, pop_size, rng, seed=seed, seed_sigma=seed_sigma, ops=ops)
@@ -339,8 +382,9 @@ def fit_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], *,
         sigma = SIGMA_START * (SIGMA_END / SIGMA_START) ** frac
         state = replace(state, ops=replace(ops, mutation_sigma=sigma))
         X = nsga2.nsga2_ask(state, rng) if multi else ga.ga_ask(state, rng)
-        ev = evaluate(tables, X, [images[k] for k in active], [cameras[k] for k in active], min_visible,
-                      kernel)
+        ev = evaluate(search_tables, X, [search_images[k] for k in active], [cameras[k] for k in active],
+                      min_visible,
+                      kernel, detrend)
         warps += ev.warps
         if multi:
             state = nsga2.nsga2_tell(state, X, ev.F)
@@ -368,10 +412,10 @@ def fit_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], *,
     if mode == "moaam" and len(cameras) > 1 and state.generation < switch_after:
         region = decide(state.X[: pop_size // 2, n_c + YAW_GENE], cameras).region
     if refine:
-        best, used = refine_local(tables, best, [images[k] for k in active], [cameras[k] for k in active],
-                                  box, min_visible=min_visible)
+        best, used = refine_local(search_tables, best, [search_images[k] for k in active],
+                                  [cameras[k] for k in active], box, min_visible=min_visible)
         warps += used
-    final = evaluate(tables, best[None], images, cameras, min_visible, kernel)
+    final = evaluate(tables, best[None], images, cameras, min_visible, kernel, detrend)
     warps += final.warps
     lms, vis = [], []
     for cam in cameras:
@@ -388,6 +432,73 @@ def fit_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], *,
                      generations=state.generation, seconds=time.perf_counter() - t0,
                      front_size=front_size, history=tuple(history),
                      tz=float(best[n_c + 6]) if depth else 0.0, depth_gene=depth)
+
+
+def highpass_tables(model, tables: KernelTables, sigma: float) -> KernelTables:
+    """The tables with the model texture high-passed: each of M(C)'s components (mean and basis, affine
+    in C, so M(C) itself is filtered) minus its Gaussian blur (sigma in reference-frame pixels, the
+    blur normalised over the frame's mask so its border does not leak in)."""
+    import cv2
+
+    from ..aam.reference import texture_to_image
+
+    ref = model.ref
+    mask = np.asarray(ref.mask, dtype=np.float32)
+    den = np.maximum(cv2.GaussianBlur(mask, (0, 0), sigma), 1e-6)
+    xy = np.round(np.asarray(ref.pixel_xy)[tables.order]).astype(np.int64)
+
+    def filt(v_sorted):
+        v = np.empty(tables.n_pixels, dtype=np.float32)
+        v[tables.order] = v_sorted
+        img = texture_to_image(v, ref)
+        hp = img - cv2.GaussianBlur(img * mask, (0, 0), sigma) / den
+        return hp[xy[:, 1], xy[:, 0]]
+
+    mean = filt(tables.tex_mean).astype(np.float32)
+    basis = np.ascontiguousarray(np.stack([filt(b) for b in tables.tex_basis]).astype(np.float32))
+    for a in (mean, basis):
+        a.setflags(write=False)
+    return replace(tables, tex_mean=mean, tex_basis=basis)
+
+
+def highpass_image(image: np.ndarray, camera: Camera, model, sigma: float) -> np.ndarray:
+    """(H, W) float32 image minus its Gaussian blur, sigma scaled from reference-frame pixels to the
+    image's pixels for a life-size face at the world origin (see :func:`highpass_tables`)."""
+    import cv2
+
+    depth = float(camera.t[2]) if camera.t[2] > 1e-6 else 1.0
+    s_img = max(sigma * camera.focal / depth / float(model.ref.scale), 0.5)
+    img = np.asarray(image, dtype=np.float32)
+    return np.ascontiguousarray(img - cv2.GaussianBlur(img, (0, 0), s_img) + 128.0)
+
+
+def _coarse_start(model, tables, images, cameras, rng, min_visible, kernel, detrend, search_tables,
+                  search_images):
+    """The coarse search's start: (seed chromosome (d,), search box, seed spread (d,), warps used).
+    The candidates are probed on the search objective (``search_tables``, ``search_images``)."""
+    from .coarse import coarse_candidates
+
+    n_c = tables.n_params
+    c_std = np.asarray(model.c_std, dtype=np.float64)
+    whole = search_box(model, cameras, None, use_detector=False, depth=True)
+    sigma = np.concatenate([INIT_C_SIGMAS * c_std, COARSE_SEED])
+    cands = coarse_candidates(model, tables, images, cameras, n_best=COARSE_CANDIDATES)
+    x0 = np.clip(np.concatenate([np.zeros(n_c), cands[0].pose]), whole.low, whole.high)
+    warps = 0
+    if len(cands) > 1:
+        best_f = np.inf
+        for cand in cands:
+            xc = np.clip(np.concatenate([np.zeros(n_c), cand.pose]), whole.low, whole.high)
+            X = np.vstack([xc, xc + rng.normal(size=(COARSE_PROBES - 1, xc.size)) * sigma])
+            X = np.clip(X, whole.low, whole.high)
+            ev = evaluate(search_tables, X, search_images, cameras, min_visible, kernel, detrend)
+            warps += ev.warps
+            f = ev.F.sum(axis=1)
+            i = int(np.argmin(f))
+            if f[i] < best_f:
+                best_f, x0 = float(f[i]), X[i]
+    box = whole.around(x0, np.concatenate([C_SIGMAS * c_std, COARSE_BOX]))
+    return np.clip(x0, box.low, box.high), box, sigma, warps
 
 
 def _freeze_gene(state: ga.GAState, gene: int, value: float) -> ga.GAState:

@@ -47,7 +47,8 @@ class KernelTables:
     both in ``order`` (pixels sorted by triangle); triangles: (n_tri, 3); pixel_xy: (n_px, 2) reference
     positions in ``order``; tri_start: (n_tri + 1,) start of each triangle's pixels; bary_affine:
     (n_tri, 3, 3) maps [x, y, 1] of a reference pixel to its barycentric weights; order: (n_px,) the
-    model's pixel index of each sorted pixel.
+    model's pixel index of each sorted pixel; shade_xy: (n_px, 2) the reference positions centred and
+    scaled to unit variance, the coordinates of the shading plane (see ``detrend``).
     """
 
     n_params: int
@@ -61,6 +62,7 @@ class KernelTables:
     tri_start: np.ndarray
     bary_affine: np.ndarray
     order: np.ndarray
+    shade_xy: np.ndarray
 
     @classmethod
     def from_model(cls, model) -> KernelTables:
@@ -91,11 +93,14 @@ class KernelTables:
         homog = np.concatenate([corners, np.ones((len(tri), 3, 1))], axis=2)  # rows [x, y, 1]
         # bary = B @ [x, y, 1] with B = inv(homog^T): the corners map to the unit vectors.
         bary_affine = np.linalg.inv(np.swapaxes(homog, 1, 2))
+        pxy = np.asarray(ref.pixel_xy, dtype=np.float64)[order]
+        shade_xy = (pxy - pxy.mean(axis=0)) / np.maximum(pxy.std(axis=0), 1e-12)
         arrays = dict(shape_mean=shape_mean, shape_basis=shape_basis,
                       tex_mean=tex_mean[order].astype(np.float32),
                       tex_basis=np.ascontiguousarray(tex_basis[:, order]).astype(np.float32),
                       triangles=tri, pixel_xy=np.ascontiguousarray(np.asarray(ref.pixel_xy)[order]),
-                      tri_start=tri_start, bary_affine=bary_affine, order=order)
+                      tri_start=tri_start, bary_affine=bary_affine, order=order,
+                      shade_xy=np.ascontiguousarray(shade_xy))
         for a in arrays.values():
             a.setflags(write=False)
         return cls(n_params=n_c, n_pixels=int(ref.n_pixels), **arrays)
@@ -160,15 +165,39 @@ def model_texture(tables: KernelTables, C: np.ndarray) -> np.ndarray:
     return tables.tex_mean + np.asarray(C, dtype=np.float32) @ tables.tex_basis
 
 
-def _finish(s_i, s_ii, s_m, s_mm, s_im, cnt, n_px, min_visible):
-    """Errors from per-chromosome moments (all (n,) float64)."""
-    cnt = np.asarray(cnt, dtype=np.float64)
+N_MOMENTS = 15  # the per-chromosome sums the kernels accumulate, in MOMENT order
+MOMENTS = ("n", "x", "y", "xx", "xy", "yy", "g", "gx", "gy", "m", "mx", "my", "gg", "mm", "gm")
+
+
+def _finish(mom: np.ndarray, n_px: int, min_visible: float, detrend: bool) -> np.ndarray:
+    """Errors from per-chromosome moments: mom (n, N_MOMENTS) float64 in MOMENTS order -> (n,).
+
+    g is the sampled image, m the model texture, (x, y) the pixel's shading coordinates. Without
+    ``detrend`` both textures are z-scored (the correlation about their means); with it the best
+    plane a + b·x + c·y is removed from each first (least squares over the visible pixels), so a
+    smooth shading ramp across the face neither helps nor hurts.
+    """
+    mom = np.asarray(mom, dtype=np.float64)
+    cnt = mom[:, 0]
     safe = np.maximum(cnt, 1.0)
-    var_i = s_ii / safe - (s_i / safe) ** 2
-    var_m = s_mm / safe - (s_m / safe) ** 2
-    cov = s_im / safe - (s_i / safe) * (s_m / safe)
-    denom = np.sqrt(np.maximum(var_i, 0.0) * np.maximum(var_m, 0.0))
-    corr = np.where(denom > 1e-12, cov / np.where(denom > 1e-12, denom, 1.0), 0.0)
+    if detrend:
+        S = np.empty((len(mom), 3, 3))
+        S[:, 0, 0], S[:, 0, 1], S[:, 0, 2] = mom[:, 0], mom[:, 1], mom[:, 2]
+        S[:, 1, 1], S[:, 1, 2], S[:, 2, 2] = mom[:, 3], mom[:, 4], mom[:, 5]
+        S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = mom[:, 1], mom[:, 2], mom[:, 4]
+        S += (1e-9 * safe)[:, None, None] * np.eye(3)
+        bg, bm = mom[:, 6:9], mom[:, 9:12]
+        sol = np.linalg.solve(S, np.stack([bg, bm], axis=2))  # (n, 3, 2)
+        ss_g = mom[:, 12] - np.einsum("nk,nk->n", bg, sol[:, :, 0])
+        ss_m = mom[:, 13] - np.einsum("nk,nk->n", bm, sol[:, :, 1])
+        ss_gm = mom[:, 14] - np.einsum("nk,nk->n", bg, sol[:, :, 1])
+    else:
+        ss_g = mom[:, 12] - mom[:, 6] ** 2 / safe
+        ss_m = mom[:, 13] - mom[:, 9] ** 2 / safe
+        ss_gm = mom[:, 14] - mom[:, 6] * mom[:, 9] / safe
+    prod = np.maximum(ss_g, 0.0) * np.maximum(ss_m, 0.0)
+    tiny = 1e-12 * safe * safe
+    corr = np.where(prod > tiny, ss_gm / np.sqrt(np.where(prod > tiny, prod, 1.0)), 0.0)
     frac = cnt / n_px
     err2 = np.maximum(2.0 - 2.0 * np.clip(corr, -1.0, 1.0), 0.0)
     err = np.sqrt(frac * err2 + (1.0 - frac) * HIDDEN_COST)
@@ -238,9 +267,9 @@ def _geometry_one(c, pose, shape_mean, shape_basis, K, Rc, tc, centre, triangles
 
 @njit(cache=True, fastmath=False)
 def _fused_numba(image, C, P, shape_mean, shape_basis, K, Rc, tc, centre, tex_mean, tex_basis, triangles,
-                 pixel_xy, tri_start, bary_affine, out, lm_out):  # pragma: no cover
+                 pixel_xy, shade_xy, tri_start, bary_affine, out, lm_out):  # pragma: no cover
     """Geometry, model texture, warp and moments for a population in one camera, one chromosome at a
-    time: out (n, 6) gets [sum g, sum g^2, sum m, sum m^2, sum g m, count], lm_out (n, 68, 2)."""
+    time: out (n, N_MOMENTS) gets the sums in MOMENTS order, lm_out (n, 68, 2)."""
     n = C.shape[0]
     n_c = C.shape[1]
     n_px = tex_mean.shape[0]
@@ -259,12 +288,21 @@ def _fused_numba(image, C, P, shape_mean, shape_basis, K, Rc, tc, centre, tex_me
             cj = np.float32(C[i, j])
             for p in range(n_px):
                 M[p] += cj * tex_basis[j, p]
-        s_i = 0.0
-        s_ii = 0.0
-        s_m = 0.0
-        s_mm = 0.0
-        s_im = 0.0
-        cnt = 0
+        a_n = 0.0
+        a_x = 0.0
+        a_y = 0.0
+        a_xx = 0.0
+        a_xy = 0.0
+        a_yy = 0.0
+        a_g = 0.0
+        a_gx = 0.0
+        a_gy = 0.0
+        a_m = 0.0
+        a_mx = 0.0
+        a_my = 0.0
+        a_gg = 0.0
+        a_mm = 0.0
+        a_gm = 0.0
         for t in range(n_tri):
             if not vis[t]:
                 continue
@@ -301,18 +339,38 @@ def _fused_numba(image, C, P, shape_mean, shape_basis, K, Rc, tc, centre, tex_me
                 top = v00 + (v01 - v00) * fx
                 g = top + ((v10 + (v11 - v10) * fx) - top) * fy
                 m = np.float64(M[p])
-                s_i += g
-                s_ii += g * g
-                s_m += m
-                s_mm += m * m
-                s_im += g * m
-                cnt += 1
-        out[i, 0] = s_i
-        out[i, 1] = s_ii
-        out[i, 2] = s_m
-        out[i, 3] = s_mm
-        out[i, 4] = s_im
-        out[i, 5] = cnt
+                sx = shade_xy[p, 0]
+                sy = shade_xy[p, 1]
+                a_n += 1.0
+                a_x += sx
+                a_y += sy
+                a_xx += sx * sx
+                a_xy += sx * sy
+                a_yy += sy * sy
+                a_g += g
+                a_gx += g * sx
+                a_gy += g * sy
+                a_m += m
+                a_mx += m * sx
+                a_my += m * sy
+                a_gg += g * g
+                a_mm += m * m
+                a_gm += g * m
+        out[i, 0] = a_n
+        out[i, 1] = a_x
+        out[i, 2] = a_y
+        out[i, 3] = a_xx
+        out[i, 4] = a_xy
+        out[i, 5] = a_yy
+        out[i, 6] = a_g
+        out[i, 7] = a_gx
+        out[i, 8] = a_gy
+        out[i, 9] = a_m
+        out[i, 10] = a_mx
+        out[i, 11] = a_my
+        out[i, 12] = a_gg
+        out[i, 13] = a_mm
+        out[i, 14] = a_gm
 
 
 def _prepare_image(image) -> np.ndarray:
@@ -325,12 +383,15 @@ def _prepare_image(image) -> np.ndarray:
 
 
 def camera_errors(tables: KernelTables, image, camera: Camera, X, min_visible: float = 0.15,
-                  kernel: str = "numba", M: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                  kernel: str = "numba", M: np.ndarray | None = None, detrend: bool = True
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """Errors of a population in one camera: X (n, n_C + 6 [+ 1]) -> (errors (n,), n_visible (n,) int).
 
     kernel: "numba" (default, one pass), "numpy" (vectorised reference) or "remap" (cv2.remap for
     the sampling, numpy for the rest). ``M`` (n, n_px) may pass precomputed model textures in the
     tables' pixel order (shared between cameras) to the numpy kernels; the numba kernel makes its own.
+    detrend: remove the best shading plane from both textures before comparing them (default; see
+    :func:`_finish`), else z-score them (the paper's photometric normalisation).
     """
     if kernel not in KERNELS:
         raise UsageError(f"kernel must be one of {KERNELS}, got {kernel!r}")
@@ -338,25 +399,25 @@ def camera_errors(tables: KernelTables, image, camera: Camera, X, min_visible: f
     X = np.atleast_2d(np.asarray(X, dtype=np.float64))
     if kernel == "numba":  # the fused kernel computes M itself
         C, P = split(X, tables.n_params)
-        out = np.empty((len(X), 6))
+        out = np.empty((len(X), N_MOMENTS))
         lm = np.empty((len(X), tables.shape_mean.shape[0], 2))
         _fused_numba(img, np.ascontiguousarray(C), np.ascontiguousarray(P), tables.shape_mean,
                      tables.shape_basis, camera.K, camera.R, camera.t, camera.center, tables.tex_mean,
-                     tables.tex_basis, tables.triangles, tables.pixel_xy, tables.tri_start,
+                     tables.tex_basis, tables.triangles, tables.pixel_xy, tables.shade_xy, tables.tri_start,
                      tables.bary_affine, out, lm)
-        s_i, s_ii, s_m, s_mm, s_im, cnt = out.T
-        return _finish(s_i, s_ii, s_m, s_mm, s_im, cnt, tables.n_pixels, min_visible), cnt.astype(np.int64)
+        return _finish(out, tables.n_pixels, min_visible, detrend), out[:, 0].astype(np.int64)
     lm, tri_vis = geometry(tables, X, camera)
     if M is None:
         M = model_texture(tables, X[:, : tables.n_params])
     g, mask = _sample_vectorised(tables, img, lm, tri_vis, use_remap=(kernel == "remap"))
-    M64 = M.astype(np.float64)
+    w = mask.astype(np.float64)
     g = np.where(mask, g, 0.0)
-    Mm = np.where(mask, M64, 0.0)
-    cnt = mask.sum(axis=1)
-    err = _finish(g.sum(1), (g * g).sum(1), Mm.sum(1), (Mm * Mm).sum(1), (g * Mm).sum(1), cnt,
-                  tables.n_pixels, min_visible)
-    return err, cnt.astype(np.int64)
+    m = np.where(mask, M.astype(np.float64), 0.0)
+    sx, sy = tables.shade_xy[:, 0], tables.shade_xy[:, 1]
+    mom = np.stack([w.sum(1), w @ sx, w @ sy, w @ (sx * sx), w @ (sx * sy), w @ (sy * sy),
+                    g.sum(1), g @ sx, g @ sy, m.sum(1), m @ sx, m @ sy,
+                    (g * g).sum(1), (m * m).sum(1), (g * m).sum(1)], axis=1)
+    return _finish(mom, tables.n_pixels, min_visible, detrend), mask.sum(axis=1).astype(np.int64)
 
 
 def _sample_vectorised(tables: KernelTables, img: np.ndarray, lm: np.ndarray, tri_vis: np.ndarray,
@@ -390,10 +451,10 @@ def _sample_vectorised(tables: KernelTables, img: np.ndarray, lm: np.ndarray, tr
 
 
 def evaluate(tables: KernelTables, X, images: Sequence, cameras: Sequence[Camera], min_visible: float = 0.15,
-             kernel: str = "numba") -> Evaluation:
+             kernel: str = "numba", detrend: bool = True) -> Evaluation:
     """All objectives of a population: X (n, n_C + 6 [+ 1]), one image (H, W) per camera.
 
-    Returns an :class:`Evaluation`.
+    Returns an :class:`Evaluation`. ``detrend``: see :func:`camera_errors`.
     """
     if len(images) != len(cameras) or not cameras:
         raise UsageError(f"give one image per camera: {len(images)} images for {len(cameras)} cameras")
@@ -402,21 +463,27 @@ def evaluate(tables: KernelTables, X, images: Sequence, cameras: Sequence[Camera
     F = np.empty((len(X), len(cameras)))
     vis = np.empty((len(X), len(cameras)), dtype=np.int64)
     for k, (img, cam) in enumerate(zip(images, cameras, strict=True)):
-        F[:, k], vis[:, k] = camera_errors(tables, img, cam, X, min_visible, kernel, M)
+        F[:, k], vis[:, k] = camera_errors(tables, img, cam, X, min_visible, kernel, M, detrend)
     return Evaluation(F=F, n_visible=vis, warps=len(X) * len(cameras))
 
 
-def reference_errors(model, image, camera: Camera, X, min_visible: float = 0.15) -> np.ndarray:
+def reference_errors(model, image, camera: Camera, X, min_visible: float = 0.15,
+                     detrend: bool = True) -> np.ndarray:
     """The plain definition, through the model's own methods, for tests: X (n, n_C + 6[+1]) -> (n,).
 
     Per chromosome: shape, pose, project, warp (W @ landmarks, bilinear), mask by the model's
-    visible triangles and the image border, z-score both textures over the mask, RMS difference.
+    visible triangles and the image border, normalise both textures over the mask (``detrend``:
+    the least-squares residual of the plane a + b·x + c·y in the reference frame's standardised
+    pixel positions, else the deviation from the mean) and scale them to unit variance, RMS difference.
     """
     from ..aam.reference import bilinear
 
     X = np.atleast_2d(np.asarray(X, dtype=np.float64))
     n_c = int(model.n_params)
     img = _prepare_image(image)
+    pxy = np.asarray(model.ref.pixel_xy, dtype=np.float64)
+    pxy = (pxy - pxy.mean(axis=0)) / np.maximum(pxy.std(axis=0), 1e-12)
+    basis = np.column_stack([np.ones(len(pxy)), pxy]) if detrend else np.ones((len(pxy), 1))
     out = np.empty(len(X))
     for i, x in enumerate(X):
         C, P = x[:n_c], x[n_c:n_c + N_POSE]
@@ -432,13 +499,16 @@ def reference_errors(model, image, camera: Camera, X, min_visible: float = 0.15)
         if frac < min_visible:
             out[i] = PENALTY + (min_visible - frac) / min_visible
             continue
+        B = basis[mask]
         gi = g[mask].astype(np.float64)
         mi = model.texture(C)[mask].astype(np.float64)
-        if gi.std() <= 1e-12 or mi.std() <= 1e-12:
+        rg = gi - B @ np.linalg.lstsq(B, gi, rcond=None)[0]
+        rm = mi - B @ np.linalg.lstsq(B, mi, rcond=None)[0]
+        if rg.std() <= 1e-9 * max(gi.std(), 1.0) or rm.std() <= 1e-9 * max(mi.std(), 1.0):
             out[i] = np.sqrt(frac * 2.0 + (1 - frac) * HIDDEN_COST)  # flat: correlates with nothing
             continue
-        zi = (gi - gi.mean()) / gi.std()
-        zm = (mi - mi.mean()) / mi.std()
+        zi = rg / rg.std()
+        zm = rm / rm.std()
         out[i] = np.sqrt((np.sum((zi - zm) ** 2) + (model.ref.n_pixels - mask.sum()) * HIDDEN_COST)
                          / model.ref.n_pixels)
     return out

@@ -20,7 +20,8 @@ class TrackSettings:
     (C in units of σ, pose genes in radians / metres / scale); box_c, box_pose: half-widths of the
     search box around the previous solution (same units; the 7th entries are for the depth gene tz,
     used when the prior has one); lost_error: a mean objective above it means
-    the track is lost; generic_budget: warps of the re-initialising generic fit (None: its default)."""
+    the track is lost; generic_budget: warps of the re-initialising generic fit (None: its default);
+    generic_init: how that generic fit starts (see ``fit_frame``'s ``init``)."""
 
     budget_warps: int = 800
     pop_size: int = 40
@@ -30,6 +31,7 @@ class TrackSettings:
     box_pose: tuple[float, ...] = (0.25, 0.4, 0.25, 0.03, 0.03, 0.15, 0.03)
     lost_error: float = 0.75
     generic_budget: int | None = None
+    generic_init: str = "coarse"
 
 
 def track_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], prior: FitResult | None, *,
@@ -44,7 +46,7 @@ def track_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], 
     tables = KernelTables.from_model(model) if tables is None else tables
     if prior is None:
         return fit_frame(model, images, cameras, rng=rng, mode=mode, budget_warps=settings.generic_budget,
-                         tables=tables, depth=depth)
+                         tables=tables, depth=depth, init=settings.generic_init)
     c_std = np.asarray(model.c_std, dtype=np.float64)
     generic = search_box(model, cameras, None, use_detector=False, depth=prior.depth_gene)
     n_pose = prior.x.size - c_std.size
@@ -56,7 +58,7 @@ def track_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], 
     if res.error <= settings.lost_error:
         return res
     again = fit_frame(model, images, cameras, rng=rng, mode=mode, budget_warps=settings.generic_budget,
-                      tables=tables, depth=depth)
+                      tables=tables, depth=depth, init=settings.generic_init)
     if again.error >= res.error:
         return replace(res, warps=res.warps + again.warps, seconds=res.seconds + again.seconds)
     return replace(again, warps=res.warps + again.warps, seconds=res.seconds + again.seconds,

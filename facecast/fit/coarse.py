@@ -1,0 +1,176 @@
+"""A coarse stereo search for the generic fit's starting pose: the model's mean face drawn at a few
+yaws, matched in every camera's (high-passed, downsampled) image by normalised cross-correlation,
+the cameras' scores averaged over hypotheses of the face centroid's 3D position (the rig is
+calibrated, so one 3D position gives every camera's face position).
+
+The depth prior: heads turn about the neck, so by default the face centroid sits ``PIVOT_BEHIND``
+in front of a pivot on the plane z = 0, i.e. at z = PIVOT_BEHIND·cos(yaw); ``depths`` searches given
+centroid depths instead (with two or more cameras the stereo views tell them apart). The templates
+are drawn the same way, the pivot at the rig's aim point.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..aam.reference import render_texture
+from ..errors import UsageError
+from ..geometry import Camera, euler_to_matrix
+
+PIVOT_BEHIND = 0.06  # metres between the face's landmark centroid and the point the head turns about
+COARSE_YAWS = tuple(np.radians(np.arange(-90.0, 91.0, 15.0)))
+COARSE_PITCHES = tuple(np.radians([-15.0, 0.0, 15.0]))
+COARSE_SCALES = (0.92, 1.0, 1.08)
+HIGHPASS_SIGMA = 3.0  # pixels at the search's resolution: removes shading, keeps eyes, brows, mouth
+GRID_STEP = 0.004  # metres between position hypotheses
+
+
+@dataclass(frozen=True)
+class CoarsePose:
+    """The best hypothesis: centroid (x, y, z) of the face in metres (world), yaw and pitch radians,
+    score (mean normalised correlation over the cameras, -1..1); pose: the chromosome's pose genes
+    [θx, θy, θz, tx, ty, s, tz] (7,) that put the mean face there."""
+
+    centroid: tuple[float, float, float]
+    yaw: float
+    pitch: float
+    score: float
+    pose: tuple[float, ...]
+
+
+def face_offset(yaw: float, pitch: float = 0.0, pivot_behind: float = PIVOT_BEHIND) -> np.ndarray:
+    """(3,) world offset from the head's pivot to the face centroid at this yaw and pitch (no roll)."""
+    return euler_to_matrix(float(pitch), float(yaw), 0.0) @ np.array([0.0, 0.0, pivot_behind])
+
+
+def highpass(image: np.ndarray, downsample: int) -> np.ndarray:
+    """(H, W) -> (H/d, W/d) float32: area-downsampled, minus its Gaussian blur (shading removed)."""
+    img = np.asarray(image, dtype=np.float32)
+    if downsample > 1:
+        img = cv2.resize(img, (img.shape[1] // downsample, img.shape[0] // downsample),
+                         interpolation=cv2.INTER_AREA)
+    return img - cv2.GaussianBlur(img, (0, 0), HIGHPASS_SIGMA)
+
+
+def _template(model, tables, camera: Camera, yaw: float, pitch: float, scale: float, downsample: int):
+    """The mean face at ``yaw`` and ``pitch`` in front of a pivot at the origin, seen by ``camera``,
+    high-passed: (template (h, w) float32, centroid pixel (2,) at full resolution, top-left (2,) of the
+    crop at the search resolution), or None when the face is not in the image."""
+    offset = face_offset(yaw, pitch)
+    shape = np.asarray(tables.shape_mean, dtype=np.float64)
+    world = scale * shape @ euler_to_matrix(float(pitch), float(yaw), 0.0).T + offset
+    uv, depth = camera.project(world)
+    if np.any(depth <= 1e-6):
+        return None
+    visible = model.visible_triangles(world, camera)
+    tri_depth = -depth[model.ref.triangles].mean(axis=1)
+    tex = np.asarray(model.texture(np.zeros(int(model.n_params))), dtype=np.float32)
+    painted, covered = render_texture(tex, uv, model.ref, (camera.height, camera.width), visible, tri_depth)
+    if covered.sum() < 50:
+        return None
+    fill = float(painted[covered].mean())
+    img = np.where(covered, painted, fill).astype(np.float32)
+    hp = highpass(img, downsample)
+    cov = cv2.resize(covered.astype(np.uint8), (hp.shape[1], hp.shape[0]), interpolation=cv2.INTER_NEAREST)
+    ys, xs = np.nonzero(cov)
+    if ys.size == 0:
+        return None
+    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+    tpl = np.where(cov[y0:y1, x0:x1] > 0, hp[y0:y1, x0:x1], 0.0).astype(np.float32)
+    if tpl.std() <= 1e-6:
+        return None
+    centroid, _ = camera.project(offset[None])
+    return tpl, centroid[0], np.array([x0, y0], dtype=np.float64)
+
+
+_CACHE: dict = {}
+
+
+def _templates(model, tables, cameras: Sequence[Camera], angles, downsample: int):
+    key = (id(model), id(tables), downsample, tuple(angles),
+           tuple(np.concatenate([c.K.ravel(), c.R.ravel(), c.t.ravel(), [c.width, c.height]]).tobytes()
+                 for c in cameras))
+    if key not in _CACHE:
+        if len(_CACHE) > 16:
+            _CACHE.clear()
+        _CACHE[key] = (model, tables, [[_template(model, tables, cam, y, p, sc, downsample)
+                                        for y, p, sc in angles] for cam in cameras])
+    return _CACHE[key][2]
+
+
+def coarse_search(model, tables, images: Sequence[np.ndarray], cameras: Sequence[Camera], **kw) -> CoarsePose:
+    """The best (centroid, yaw) hypothesis for images (H, W) seen by calibrated cameras; see the
+    module docstring and :func:`coarse_candidates` for the keywords."""
+    return coarse_candidates(model, tables, images, cameras, n_best=1, **kw)[0]
+
+
+def coarse_candidates(model, tables, images: Sequence[np.ndarray], cameras: Sequence[Camera], *,
+                      n_best: int = 3, yaws=COARSE_YAWS, pitches=COARSE_PITCHES, scales=COARSE_SCALES,
+                      depths=None,
+                      downsample: int = 2, grid_step: float = GRID_STEP, margin: float = 0.05
+                      ) -> list[CoarsePose]:
+    """The ``n_best`` best hypotheses, best first, each the best position for its own yaw and pitch
+    (so they differ in angles). ``depths``: None for the pivot prior, else a sequence of centroid
+    depths (world z, metres) to search. Pure and deterministic; costs no warps (one correlation map
+    per camera and angle pair)."""
+    from .fitter import pixel_to_plane
+
+    cameras = list(cameras)
+    if len(images) != len(cameras) or not cameras:
+        raise UsageError(f"give one image per camera: {len(images)} images for {len(cameras)} cameras")
+    hps = [highpass(im, downsample) for im in images]
+    angles = [(float(y), float(p), float(sc)) for y in yaws for p in pitches for sc in scales]
+    tpls = _templates(model, tables, cameras, angles, downsample)
+    corners = []  # the plane z = 0's part that the cameras see (their union, less a margin)
+    for cam in cameras:
+        mx, my = margin * cam.width, margin * cam.height
+        px = np.array([[mx, my], [cam.width - 1 - mx, my], [mx, cam.height - 1 - my],
+                       [cam.width - 1 - mx, cam.height - 1 - my]])
+        corners.append(pixel_to_plane(cam, px))
+    corners = np.vstack(corners)
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    gx = np.arange(lo[0], hi[0] + 1e-9, grid_step)
+    gy = np.arange(lo[1], hi[1] + 1e-9, grid_step)
+    GX, GY = np.meshgrid(gx, gy)
+    grid = np.column_stack([GX.ravel(), GY.ravel()])
+    found = []
+    projected: dict = {}  # centroid depths -> (points, per-camera (pixels, in front)), shared by the angles
+    for j, (yaw, pitch, scale) in enumerate(angles):
+        zs = (float(face_offset(yaw, pitch)[2]),) if depths is None else tuple(float(z) for z in depths)
+        if zs not in projected:
+            pts = np.vstack([np.column_stack([grid, np.full(len(grid), z)]) for z in zs])  # (n_h, 3)
+            projected[zs] = (pts, [cam.project(pts) for cam in cameras])
+        points, proj = projected[zs]
+        n_h = len(points)
+        total = np.zeros(n_h)
+        n_used = 0
+        for k in range(len(cameras)):
+            t = tpls[k][j]
+            hp = hps[k]
+            if t is None or t[0].shape[0] >= hp.shape[0] or t[0].shape[1] >= hp.shape[1]:
+                continue
+            n_used += 1
+            tpl, c0, tl0 = t
+            res = cv2.matchTemplate(hp, tpl, cv2.TM_CCOEFF_NORMED)
+            uv, depth = proj[k]
+            loc = tl0 + (uv - c0) / downsample  # the crop's top-left for each hypothesis
+            ix = np.round(loc[:, 0]).astype(np.int64)
+            iy = np.round(loc[:, 1]).astype(np.int64)
+            ok = (depth > 1e-6) & (ix >= 0) & (iy >= 0) & (ix < res.shape[1]) & (iy < res.shape[0])
+            total[ok] += res[iy[ok], ix[ok]]
+            total[~ok] -= 1.0
+        if n_used == 0:
+            continue
+        i = int(np.argmax(total))
+        c = points[i]
+        found.append(CoarsePose(centroid=(float(c[0]), float(c[1]), float(c[2])), yaw=yaw, pitch=pitch,
+                                score=float(total[i] / len(cameras)),
+                                pose=(pitch, yaw, 0.0, float(c[0]), float(c[1]), scale, float(c[2]))))
+    if not found:
+        raise UsageError("the coarse search found no camera that sees a face-sized region; check the cameras")
+    found.sort(key=lambda f: -f.score)
+    return found[:max(int(n_best), 1)]
