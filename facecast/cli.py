@@ -53,6 +53,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("bench", "stream"): ("bytes per frame, latency and fps through one router (JSON)",
                           "bench.stream:stream"),
     ("bench", "soak"): ("long run: memory slope, drops, staleness (JSON)", "bench.soak:soak"),
+    ("bench", "impair"): ("loss, jitter, reordering: staleness, extrapolation (JSON)", "bench.impair:impair"),
     ("bench", "fuzz"): ("random and mutated payloads into the Frame/Profile decoders (JSON)",
                         "bench.fuzz:fuzz"),
 }

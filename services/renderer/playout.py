@@ -22,6 +22,9 @@ from protocol.messages import Frame
 
 STATES = ("held", "interpolated", "extrapolated", "stale")
 OUTCOMES = ("accepted", "duplicate", "old", "stale", "lost", "disordered", "restart")
+# "stale" names both an outcome (dropped on arrival) and a state (drawn fading): the counters keep
+# them apart by counting the outcome as "stale_arrival".
+COUNTERS = tuple("stale_arrival" if o == "stale" else o for o in OUTCOMES) + STATES
 
 
 @dataclass(frozen=True)
@@ -113,7 +116,7 @@ class PlayerBuffer:
         self._seen: deque[int] = deque(maxlen=4 * config.capacity)
         self._seen_set: set[int] = set()
         self._delays: deque[float] = deque(maxlen=config.offset_window)
-        self.counts: dict[str, int] = dict.fromkeys(OUTCOMES + STATES, 0)
+        self.counts: dict[str, int] = dict.fromkeys(COUNTERS, 0)
 
     @property
     def offset(self) -> float | None:
@@ -143,7 +146,7 @@ class PlayerBuffer:
     def push(self, frame: Frame, arrival: float) -> str:
         """Take one frame that arrived at receiver time ``arrival``; returns its outcome (OUTCOMES)."""
         outcome = self._push(frame, arrival)
-        self.counts[outcome] += 1
+        self.counts["stale_arrival" if outcome == "stale" else outcome] += 1
         return outcome
 
     def _push(self, frame: Frame, arrival: float) -> str:
@@ -202,7 +205,7 @@ class Playout:
     def __init__(self, config: PlayoutConfig = PlayoutConfig()) -> None:
         self.config = config
         self._players: dict[str, PlayerBuffer] = {}
-        self._retired: dict[str, int] = dict.fromkeys(OUTCOMES + STATES, 0)
+        self._retired: dict[str, int] = dict.fromkeys(COUNTERS, 0)
         self.despawned = 0
 
     @property

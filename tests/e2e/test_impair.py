@@ -1,0 +1,197 @@
+"""An impaired stream over a real router on loopback: loss, bursts, duplicates, reordering, jitter
+and late frames injected on the publishing side. The renderer survives, classifies every arrival
+(duplicate, old, disordered) and extrapolates, then fades to neutral, as the playout promises."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from e2e_helpers import wait_for
+
+from bench.impair import ImpairedLink, Impairment, frame_stream, publish
+from bench.stream import bench_profile, studio_avatar
+from protocol.codec import encode_frame, encode_profile
+from protocol.keys import frame_key, online_key, profile_key
+from protocol.messages import Frame
+from services.renderer.draw import AvatarDrawer
+from services.renderer.playout import PlayoutConfig
+from services.renderer.service import RendererConfig, RendererService
+from services.transport import ZenohBus, zenoh_config
+
+pytestmark = pytest.mark.e2e
+
+SESSION = "imp"
+N_FRAMES = 60
+RATE = 25.0
+# The playout delay is well above the reorder hold (one frame, 40 ms) plus the jitter, so that on
+# loopback every surviving frame of "alice" is still ahead of the render time when it arrives, even
+# on a busy machine; bob's late frames come later still.
+PLAYOUT = PlayoutConfig(delay=0.3, max_extrapolation=0.25, fade=0.3, staleness=1.5)
+ALICE = Impairment("alice", loss=0.1, burst_start=0.03, burst_end=0.3, duplicate=0.15, reorder=0.15,
+                   jitter=0.015)
+BOB = Impairment("bob", late=0.12, late_delay=0.7)  # a late frame arrives long after its turn
+BOB_CLEAN_TAIL = 20  # bob's last frames skip the link: every late frame has newer ones after it
+# what each arriving frame is counted as (the playout's "restart" is a side note, not an arrival)
+ARRIVALS = ("accepted", "duplicate", "old", "stale_arrival", "lost", "disordered")
+SKIPPED = 10  # carol sends this seq after the next one, with that one's capture time
+
+
+class Player:
+    def __init__(self, endpoint, name, n_aus, seed):
+        self._cm = ZenohBus.open(zenoh_config(connect=[endpoint]))
+        self.bus = self._cm.__enter__()
+        self.name = name
+        self.profile = bench_profile(name, n_aus, np.random.default_rng(seed))
+        self.key = frame_key(SESSION, name)
+        self.bus.serve(profile_key(SESSION, name), encode_profile(self.profile))
+        self.bus.declare_token(online_key(SESSION, name))
+
+    def close(self):
+        self._cm.__exit__(None, None, None)
+
+
+def carol_stream(player, rng):
+    """Clean frames, except that seq SKIPPED comes right after SKIPPED + 1 with its capture time."""
+    frames = frame_stream(player.profile.ranges.n_appearance, rng)
+    start = time.monotonic()
+    held = None
+    for seq in range(N_FRAMES):
+        pose, c = next(frames)
+        frame = Frame(seq=seq, capture_time=time.time(), pose=pose, appearance=c, fit_error=0.1)
+        if seq == SKIPPED:
+            held = (pose, c)
+        else:
+            player.bus.put(player.key, encode_frame(frame, player.profile.ranges))
+        if seq == SKIPPED + 1:
+            odd = Frame(seq=SKIPPED, capture_time=frame.capture_time, pose=held[0], appearance=held[1],
+                        fit_error=0.1)
+            player.bus.put(player.key, encode_frame(odd, player.profile.ranges))
+        pause = start + (seq + 1) / RATE - time.monotonic()
+        if pause > 0:
+            time.sleep(pause)
+
+
+class Tail:
+    """Sends through ``link`` except the last ``clean`` of ``n`` messages, which go straight out."""
+
+    def __init__(self, link, bus, n, clean):
+        self.link, self.bus, self.left, self.clean = link, bus, n, clean
+
+    def put(self, key, payload):
+        (self.bus if self.left <= self.clean else self.link).put(key, payload)
+        self.left -= 1
+
+
+def test_impaired_stream_is_survived_counted_and_faded(router_endpoint):
+    avatar = studio_avatar("cartoon")
+    n = avatar.vertex_map.n_params
+    players = {name: Player(router_endpoint, name, n, seed) for seed, name in
+               enumerate(("alice", "bob", "carol"), start=1)}
+    links = {"alice": ImpairedLink(players["alice"].bus, ALICE, np.random.default_rng(11)),
+             "bob": ImpairedLink(players["bob"].bus, BOB, np.random.default_rng(12))}
+    cm = ZenohBus.open(zenoh_config(connect=[router_endpoint]))
+    bus = cm.__enter__()
+    drawer = AvatarDrawer(96, 72)
+    # one renderer per player (sharing a session): each one's playout counts are that player's
+    services = {name: RendererService(bus, RendererConfig(session=SESSION, player=name, playout=PLAYOUT),
+                                      {"cartoon": avatar}, drawer) for name in players}
+
+    def ready():
+        return all(name in s.players and s.players[name].profile is not None
+                   for name, s in services.items())
+
+    senders = {"alice": links["alice"],
+               "bob": Tail(links["bob"], players["bob"].bus, N_FRAMES, BOB_CLEAN_TAIL)}
+    threads = []
+    try:
+        assert wait_for(lambda: ([s.step() for s in services.values()], ready())[1], timeout=20)
+        threads = [threading.Thread(target=publish, args=(senders[name], players[name].key,
+                                                          players[name].profile.ranges,
+                                                          np.random.default_rng(20 + i), N_FRAMES, RATE))
+                   for i, name in enumerate(senders)]
+        threads.append(threading.Thread(target=carol_stream,
+                                        args=(players["carol"], np.random.default_rng(30))))
+        for t in threads:
+            t.start()
+        drawn = {name: [] for name in players}
+
+        def step():
+            for s in services.values():
+                for d in s.step():
+                    drawn[d.player].append(d)
+
+        def arrived():
+            step()
+            return sum(sum(s.playout.counts()[k] for k in ARRIVALS) for s in services.values())
+
+        while any(t.is_alive() for t in threads):
+            step()
+            time.sleep(0.02)
+        assert wait_for(lambda: (step(), links["bob"].delayed.waiting() == 0)[1], timeout=5)
+        for link in links.values():
+            link.close()  # what was still held back for reordering goes now
+        sent = {name: link.counts() for name, link in links.items()}
+        sent["bob"]["sent"] += BOB_CLEAN_TAIL
+        sent["carol"] = {"sent": N_FRAMES}
+        # every frame sent arrives on loopback; then the playout runs past the fade
+        # everything sent arrives on loopback, but for what zenoh itself drops under load
+        # (frames go out with congestion control DROP)
+        wait_for(lambda: arrived() >= sum(s["sent"] for s in sent.values()), timeout=5)
+        end = time.monotonic() + PLAYOUT.delay + PLAYOUT.max_extrapolation + PLAYOUT.fade + 0.5
+        while time.monotonic() < end:
+            step()
+            time.sleep(0.02)
+        stats = {name: s.stats() for name, s in services.items()}
+    finally:
+        for t in threads:
+            t.join(10)
+        for s in services.values():
+            s.close()
+        cm.__exit__(None, None, None)
+        for p in players.values():
+            p.close()
+
+    for st in stats.values():
+        assert st["rejected"] == {} and st["counts"]["no_profile"] == 0, st
+    got = {name: st["playout"] for name, st in stats.items()}
+    drops = {}
+    for name in players:
+        received = stats[name]["counts"]["frames"]
+        assert sum(got[name][k] for k in ARRIVALS) == received, (name, got[name])  # each one classified
+        drops[name] = sent[name]["sent"] - received
+        assert 0 <= drops[name] <= 2, (name, sent[name], stats[name])
+
+    a, sa, da = got["alice"], sent["alice"], drops["alice"]
+    assert sa["lost"] > 0 and sa["duplicated"] > 0 and sa["reordered"] > 0, sa
+    assert sa["duplicated"] - da <= a["duplicate"] <= sa["duplicated"]  # every second copy recognised
+    # every frame that survived, reordered or not, is played
+    assert sa["sent"] - sa["duplicated"] - da <= a["accepted"] <= sa["sent"] - sa["duplicated"]
+    assert a["old"] == a["stale_arrival"] == a["disordered"] == a["restart"] == 0
+
+    b, sb, db = got["bob"], sent["bob"], drops["bob"]
+    assert sb["late"] > 0, sb
+    # a late frame arrives after the render time passed it and newer frames were played: it is old
+    assert sb["late"] - db <= b["old"] <= sb["late"]
+    assert b["accepted"] + b["old"] == N_FRAMES - db and b["duplicate"] == b["disordered"] == 0
+
+    c, dc = got["carol"], drops["carol"]
+    assert 1 - dc <= c["disordered"] <= 1 and c["accepted"] + c["disordered"] == N_FRAMES - dc
+    assert c["old"] == c["duplicate"] == 0
+
+    for name, images in drawn.items():
+        states = [d.state for d in images]
+        assert states.count("interpolated") > N_FRAMES // 2, (name, states)
+        # after the last frame: extrapolation for a bounded time, then a fade to the neutral face
+        tail = states[max(i for i, s in enumerate(states) if s == "interpolated") + 1:]
+        assert tail and tail[0] == "extrapolated" and tail[-1] == "stale", (name, tail)
+        first_stale = tail.index("stale")
+        assert set(tail[:first_stale]) == {"extrapolated"} and set(tail[first_stale:]) == {"stale"}
+        stale = images[len(states) - len(tail) + first_stale:]
+        assert all(np.array_equal(d.pose, stale[0].pose) for d in stale)  # extrapolation stopped
+        norms = [float(np.abs(d.appearance).sum()) for d in stale]
+        assert all(x >= y for x, y in zip(norms, norms[1:], strict=False))  # fading, never back
+        assert norms[-1] == 0.0 and norms[0] > 0.0
+        assert not np.any(images[-1].c_avatar)  # neutral: C_A = A0 · 0
