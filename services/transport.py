@@ -60,6 +60,9 @@ def zenoh_config(connect: Sequence[str] = (), listen: Sequence[str] = (), mode: 
         "listen/endpoints": list(listen),
         "scouting/multicast/enabled": False,
         "scouting/gossip/enabled": False,
+        # Retry a lost router every 250-500 ms instead of zenoh's 1, 3, 7 s back-off: a restarted
+        # router is back in the stream within a frame or two.
+        "connect/retry": {"period_init_ms": 250, "period_max_ms": 500, "period_increase_factor": 2},
     }
     if connect_timeout is None or connect_timeout > 0:
         settings["connect/timeout_ms"] = -1 if connect_timeout is None else int(connect_timeout * 1000)

@@ -36,7 +36,7 @@ class RendererConfig:
     session: str
     player: str | None = None
     avatar: str | None = None
-    playout: PlayoutConfig = field(default_factory=lambda: PlayoutConfig(delay=0.03))
+    playout: PlayoutConfig = field(default_factory=lambda: PlayoutConfig(delay=0.05))
     profile_timeout: float = 1.0
     profile_retry: float = 1.0
 
