@@ -40,6 +40,79 @@ class RetargetBench:
     quiet: bool = False
 
 
+def retarget_error(pred: np.ndarray, truth: np.ndarray, d_eye) -> dict:
+    """Vertex distances between two animations of one avatar, in units of its D_eye.
+
+    pred, truth: (n_frames, n_vertices, 3); d_eye: a number or (n_frames,) per-frame eye distances.
+    Returns {"err_mean": mean over all vertices and frames, "err_p95": 95th percentile of the same
+    distances, "err_frame_p95": 95th percentile over frames of each frame's mean}.
+    """
+    P = np.asarray(pred, dtype=np.float64)
+    T = np.asarray(truth, dtype=np.float64)
+    if P.shape != T.shape or P.ndim != 3 or P.shape[2] != 3:
+        raise UsageError(f"predicted and true vertices must both be (n_frames, n_vertices, 3), got "
+                         f"{P.shape} and {T.shape}")
+    d = np.broadcast_to(np.asarray(d_eye, dtype=np.float64), (P.shape[0],))
+    if not np.all(np.isfinite(d)) or np.any(d <= 0):
+        raise UsageError("D_eye must be a positive distance")
+    err = np.linalg.norm(P - T, axis=-1) / d[:, None]
+    return {"err_mean": float(err.mean()), "err_p95": float(np.percentile(err, 95)),
+            "err_frame_p95": float(np.percentile(err.mean(axis=1), 95))}
+
+
+def compare_selectors(C: np.ndarray, k: int, rng: np.random.Generator, n_random: int = 10) -> dict:
+    """Reconstruction of the whole database C (n_frames, m) from the k key expressions of each selector.
+
+    Returns {name: {"indices", "reconstruction_error", "seconds"}} for hull, maxvol and farthest,
+    "random": the mean and spread of the error over n_random random selections, and "hull_n_dims": the
+    principal dimensions the hull was taken in.
+    """
+    from facecast.retarget.select import (
+        hull_candidates,
+        reconstruction_error,
+        select_farthest,
+        select_hull,
+        select_maxvol,
+        select_random,
+    )
+
+    out: dict = {}
+    for name, pick in (("hull", lambda: select_hull(C, k)), ("maxvol", lambda: select_maxvol(C, k)),
+                       ("farthest", lambda: select_farthest(C, k, rng))):
+        t0 = time.perf_counter()
+        idx = pick()
+        out[name] = {"indices": np.asarray(idx).tolist(),
+                     "reconstruction_error": reconstruction_error(C, idx),
+                     "seconds": time.perf_counter() - t0}
+    errs = [reconstruction_error(C, select_random(C, k, rng)) for _ in range(int(n_random))]
+    out["random"] = {"reconstruction_error": float(np.mean(errs)),
+                     "reconstruction_error_sd": float(np.std(errs)), "n": int(n_random)}
+    out["hull_n_dims"] = int(hull_candidates(C, k)[1])
+    return out
+
+
+def compare_atms(CG_keys: np.ndarray, CA_keys: np.ndarray, CG_test: np.ndarray, truth_vertices: np.ndarray,
+                 vertices, d_eye, time_apply: bool = True) -> dict:
+    """Least squares against PCR on a held-out performance.
+
+    CG_keys: (k, m), CA_keys: (k, n) the key expressions; CG_test: (n_frames, m); truth_vertices:
+    (n_frames, n_vertices, 3) the avatar driven by the truth; vertices: C_A (n_frames, n) -> (n_frames,
+    n_vertices, 3). Returns {method: retarget_error(...) + {"n_components"[, "apply_us"]}}.
+    """
+    from facecast.retarget.atm import atm_apply_us, fit_least_squares, fit_pcr
+
+    out = {}
+    for name, fit in (("least_squares", fit_least_squares), ("pcr", fit_pcr)):
+        atm = fit(CG_keys, CA_keys)
+        pred = vertices(atm.apply(np.asarray(CG_test, dtype=np.float64)))
+        res = retarget_error(pred, truth_vertices, d_eye)
+        res["n_components"] = int(atm.n_components)
+        if time_apply:
+            res["apply_us"] = atm_apply_us(atm)
+        out[name] = res
+    return out
+
+
 def _errors(am, atm, CG: np.ndarray, V_true: np.ndarray) -> np.ndarray:
     """(n_frames, n_vertices) vertex distances / D_eye; atm None: CG already holds C_A."""
     V = am.vertex_map.vertices(CG if atm is None else atm.apply(CG))
@@ -57,14 +130,15 @@ def _oracle_CA(avatar, am, w_true: np.ndarray) -> np.ndarray:
 
 
 def _stats(err: np.ndarray) -> dict:
+    """retarget_error's statistics from (n_frames, n_vertices) distances already divided by D_eye."""
     return {"err_mean": float(np.mean(err)), "err_p95": float(np.percentile(err, 95)),
-            "err_frame_max": float(np.max(np.mean(err, axis=-1)))}
+            "err_frame_p95": float(np.percentile(np.mean(err, axis=-1), 95))}
 
 
 def main(cfg: RetargetBench) -> dict:
     """Run the benchmark -> the JSON-able result (and the picture strip when cfg.strip is set)."""
     from enroll.avatar import studio_avatar
-    from enroll.database import default_cache_dir
+    from enroll.database import default_cache_dir, load_or_build_human
     from enroll.enrolment import (
         EnrolSettings,
         capture_synthetic_keys,
@@ -102,6 +176,19 @@ def main(cfg: RetargetBench) -> dict:
 
     out: dict = {"k": cfg.k, "hdb_frames": cfg.hdb_frames, "frames": cfg.frames, "seed": cfg.seed,
                  "selectors": {}, "avatars": {}}
+    hdb = load_or_build_human(cache, cfg.hdb_frames, settings.hdb_seed, variance=settings.hdb_variance)
+    out["m_human"] = int(hdb.C.shape[1])
+    comparison = compare_selectors(hdb.C, cfg.k, np.random.default_rng([cfg.seed, 904]), n_random=10)
+    out["database_reconstruction"] = {name: v["reconstruction_error"] for name, v in comparison.items()
+                                      if isinstance(v, dict)}
+    out["hull_n_dims"] = comparison["hull_n_dims"]
+    # With k - 1 >= m every selection spans the whole space and scores 0; half the modes still discriminates.
+    from facecast.retarget.select import reconstruction_error
+
+    half = max(1, out["m_human"] // 2)
+    out[f"database_reconstruction_{half}_modes"] = {
+        name: reconstruction_error(hdb.C, np.asarray(v["indices"]), n_modes=half)
+        for name, v in comparison.items() if isinstance(v, dict) and "indices" in v}
     gamer: dict = {}
     for selector in ("hull", ALT_SELECTOR):
         keys = key_expressions(cache, replace(settings, selector=selector), cfg.quiet, selector)

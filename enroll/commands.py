@@ -1,0 +1,209 @@
+"""``facecast enroll avatar|gamer|show``: argument parsing only; the work is in enroll/enrolment.py."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from facecast.errors import UsageError
+
+from .avatar import default_avatars_dir
+from .database import default_cache_dir
+from .gamer import FINE_TUNE
+from .profile import default_profiles_dir
+
+
+def _common(parser) -> None:
+    parser.add_argument("--cache", type=Path, default=None,
+                        help="cache for built databases and models "
+                             "(default $FACECAST_CACHE or ~/.cache/facecast)")
+    parser.add_argument("--avatars-dir", type=Path, default=None,
+                        help="where avatar files live "
+                             "(default $FACECAST_AVATARS or ~/.local/share/facecast/avatars)")
+    parser.add_argument("--k", type=int, default=28, help="number of key expressions (default 28)")
+    parser.add_argument("--selector", default="hull", help="key-expression selector: hull (default), maxvol, "
+                                                           "farthest")
+    parser.add_argument("--hdb-frames", type=int, default=4000,
+                        help="frames of the human expression database (default 4000)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _settings(args):
+    from .enrolment import EnrolSettings
+
+    if args.k < 3:
+        raise UsageError(f"--k must be at least 3, got {args.k}")
+    if args.hdb_frames < max(8, args.k):
+        raise UsageError(f"--hdb-frames must be at least max(8, k), got {args.hdb_frames}")
+    extra = {}
+    if getattr(args, "budget", None) is not None:
+        extra["budget_warps"] = args.budget
+    return EnrolSettings(k=args.k, selector=args.selector, hdb_frames=args.hdb_frames, **extra)
+
+
+def avatar(parser):
+    """facecast enroll avatar --avatar NAME [--k 28 --out DIR --replace IDX=path.obj --export-obj DIR]"""
+    parser.add_argument("--avatar", required=True, help="studio avatar name (cartoon, ogre, alien, ...)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="directory for the avatar file (default <avatars-dir>/NAME)")
+    parser.add_argument("--replace", action="append", default=[], metavar="IDX=path.obj",
+                        help="use your own mesh (OBJ, the avatar's topology) for key expression IDX; "
+                             "repeatable")
+    parser.add_argument("--export-obj", type=Path, default=None, metavar="DIR",
+                        help="write the suggested key expressions as OBJ files for editing")
+    _common(parser)
+
+    def run(args) -> int:
+        from facecast.studio.avatars import AVATAR_NAMES
+
+        from .avatar import read_replacements, save_avatar, studio_avatar
+        from .enrolment import enrol_avatar, key_expressions
+
+        if args.avatar not in AVATAR_NAMES:
+            raise UsageError(f"unknown avatar {args.avatar!r}; choose one of {', '.join(AVATAR_NAMES)}")
+        settings = _settings(args)
+        replacements = read_replacements(args.replace, studio_avatar(args.avatar))
+        keys = key_expressions(args.cache or default_cache_dir(), settings, args.quiet)
+        am = enrol_avatar(args.avatar, keys, settings, replacements, args.export_obj, args.quiet)
+        out = args.out or (args.avatars_dir or default_avatars_dir()) / args.avatar
+        path = save_avatar(am, out)
+        print(am.describe())
+        print(f"key expressions: {keys.k} by {keys.selector}, H-database reconstruction error "
+              f"{keys.reconstruction_error:.3f}")
+        if args.export_obj is not None:
+            print(f"suggested key expressions written to {args.export_obj} (key_XX.obj)")
+        print(f"wrote {path}")
+        return 0
+
+    return run
+
+
+def _write_key_picture(am, i: int, path: Path) -> None:
+    import cv2
+
+    from facecast.gl.render import render
+
+    from .database import STUDIO_LIGHT, frontal_camera
+
+    mesh = am.mesh(am.C_A[i])
+    lm_cam = frontal_camera(mesh.vertices[np.argsort(mesh.vertices[:, 2])[-400:]], 256, fill=0.5)
+    img = render(mesh, lm_cam, STUDIO_LIGHT, background=(40, 40, 40)).rgb
+    cv2.imwrite(str(path), np.ascontiguousarray(img[..., ::-1]))
+
+
+def gamer(parser):
+    """facecast enroll gamer --player NAME (--synthetic | --cameras 0,2 --rig rig.json) [--avatars all]"""
+    parser.add_argument("--player", required=True, help="player id (letters, digits, '_' and '-')")
+    src = parser.add_mutually_exclusive_group(required=True)
+    src.add_argument("--synthetic", action="store_true", help="enrol the studio's synthetic gamer")
+    src.add_argument("--cameras", default=None, help="webcam indices, e.g. 0,2 (needs --rig)")
+    parser.add_argument("--rig", type=Path, default=None, help="rig file from 'facecast calibrate'")
+    parser.add_argument("--avatars", default="all", help="avatars to enrol for: all or a comma list")
+    parser.add_argument("--profiles", type=Path, default=None,
+                        help="profiles directory "
+                             "(default $FACECAST_PROFILES or ~/.local/share/facecast/profiles)")
+    parser.add_argument("--fine-tune", default=None, choices=FINE_TUNE,
+                        help="landmark correction: truth (synthetic default), files (.pts you edit; "
+                             "the default with cameras) or none")
+    parser.add_argument("--work", type=Path, default=None,
+                        help="where key-expression pictures and .pts files go "
+                             "(default <profiles>/.work-PLAYER)")
+    parser.add_argument("--atm", default="pcr", choices=("pcr", "least_squares"),
+                        help="ATM fit (default pcr)")
+    parser.add_argument("--budget", type=int, default=None, help="generic MOAAM budget in warps per frame")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic gamer and the fits")
+    _common(parser)
+
+    def run(args) -> int:
+        from facecast.studio.avatars import AVATAR_NAMES
+
+        from .enrolment import (
+            avatar_file_hashes,
+            capture_synthetic_keys,
+            describe_weights,
+            enrol_player,
+            ensure_avatars,
+            save_enrolment,
+            synthetic_gamer,
+        )
+        from .profile import load_profile
+
+        settings = _settings(args)
+        names = list(AVATAR_NAMES) if args.avatars == "all" else [a for a in args.avatars.split(",") if a]
+        unknown = [a for a in names if a not in AVATAR_NAMES]
+        if unknown or not names:
+            raise UsageError(f"unknown avatar(s) {unknown}; choose from {', '.join(AVATAR_NAMES)} or all")
+        cache = args.cache or default_cache_dir()
+        avatars_dir = args.avatars_dir or default_avatars_dir()
+        profiles = args.profiles or default_profiles_dir()
+        work = args.work or profiles / f".work-{args.player}"
+        work.mkdir(parents=True, exist_ok=True)
+        fine_tune = args.fine_tune or ("truth" if args.synthetic else "files")
+        if not args.synthetic and args.rig is None:
+            raise UsageError("--cameras needs --rig rig.json (make one with 'facecast calibrate')")
+        avatars = ensure_avatars(names, avatars_dir, cache, settings, args.quiet)
+        weights = avatars[0].weights
+        rng = np.random.default_rng([args.seed, 5])
+
+        def show(i: int) -> None:
+            pic = work / f"key_{i:02d}.png"
+            _write_key_picture(avatars[0], i, pic)
+            print(f"key expression {i + 1}/{len(weights)}: {describe_weights(weights[i])}  (picture: {pic})")
+
+        if args.synthetic:
+            head, style = synthetic_gamer(args.seed)
+            captures = capture_synthetic_keys(head, style, weights, rng, on_key=show)
+            confirm = None
+        else:
+            captures = _capture_cameras(args, weights, show)
+            confirm = (lambda msg: input(msg + " ")) if sys.stdin.isatty() else None
+        enrolment = enrol_player(args.player, avatars, captures, cache, settings, rng, fine_tune, work,
+                                 confirm=confirm, method=args.atm,
+                                 avatar_hashes=avatar_file_hashes(avatars_dir, names), quiet=args.quiet)
+        path = save_enrolment(enrolment, profiles)
+        print(load_profile(profiles, args.player).describe())
+        print(f"wrote {path}")
+        return 0
+
+    return run
+
+
+def _capture_cameras(args, weights, show):
+    from facecast.studio.rig import load_rig
+    from services.analyzer.sources import WebcamSource, parse_camera_indices
+
+    from .gamer import StereoCapture
+
+    if args.rig is None:
+        raise UsageError("--cameras needs --rig rig.json (make one with 'facecast calibrate')")
+    rig = load_rig(args.rig)
+    indices = parse_camera_indices(args.cameras)
+    if len(indices) != len(rig):
+        raise UsageError(f"{len(indices)} cameras given but the rig {args.rig} has {len(rig)}")
+    caps = []
+    with WebcamSource(indices, width=rig.cameras[0].width, height=rig.cameras[0].height) as source:
+        frames = iter(source)
+        for i in range(len(weights)):
+            show(i)
+            if sys.stdin.isatty():
+                input("imitate it, hold still and press Enter ")
+            cap = next(frames)
+            caps.append(StereoCapture(images=tuple(np.ascontiguousarray(im[..., ::-1]) for im in cap.images),
+                                      cameras=rig.cameras))
+    return caps
+
+
+def show(parser):
+    """facecast enroll show --player NAME"""
+    parser.add_argument("--player", required=True, help="player id")
+    parser.add_argument("--profiles", type=Path, default=None, help="profiles directory")
+
+    def run(args) -> int:
+        from .profile import load_profile
+
+        print(load_profile(args.profiles or default_profiles_dir(), args.player).describe())
+        return 0
+
+    return run

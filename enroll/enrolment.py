@@ -1,0 +1,247 @@
+"""Enrolment end to end, apart from argument parsing: avatars from the key expressions, then a player's
+gamer database, model, ATMs and profile. The CLI (enroll/commands.py) and the benchmark call these.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from facecast.errors import DataError, UsageError
+from facecast.progress import Progress
+from facecast.retarget.atm import ATM, fit_least_squares, fit_pcr
+
+from .avatar import (
+    AvatarModel,
+    avatar_database,
+    avatar_dir,
+    build_avatar_model,
+    export_key_meshes,
+    load_avatar,
+    save_avatar,
+)
+from .database import KeyExpressions, load_or_build_human, select_keys
+from .gamer import (
+    FINE_TUNE,
+    GamerDatabase,
+    GamerStyle,
+    Localised,
+    StereoCapture,
+    build_gamer_database,
+    from_files,
+    from_truth,
+    gamer_identity,
+    gamer_style,
+    imitate,
+    load_or_build_generic,
+    localise,
+    synthetic_capture,
+    write_landmark_files,
+)
+from .profile import AVATAR_FILE_KEY, PlayerProfile, make_ranges, save_profile, sha256_file
+
+ATM_METHODS = ("pcr", "least_squares")
+
+
+@dataclass(frozen=True)
+class EnrolSettings:
+    """Sizes of everything enrolment builds. The defaults are the paper's; tests shrink them."""
+
+    k: int = 28
+    selector: str = "hull"
+    hdb_frames: int = 4000
+    hdb_seed: int = 0
+    hdb_variance: float = 0.98
+    generic_identities: int = 12
+    generic_expressions: int = 4
+    generic_seed: int = 0
+    budget_warps: int = 6000
+    pop_size: int = 60
+    variance: float = 0.98
+    avatar_variance: float = 0.98
+    fit_init: str | None = None  # fit_frame's init ("coarse", "box"); None: the fitter's default
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def key_expressions(cache_dir: str | os.PathLike, settings: EnrolSettings, quiet: bool = False,
+                    selector: str | None = None) -> KeyExpressions:
+    """The H-database (cached) and its k key expressions."""
+    bars: list[Progress] = []
+
+    def progress(i: int) -> None:  # a bar only when the database is really built, not read from the cache
+        if not bars:
+            bars.append(Progress(settings.hdb_frames, "human database (rendering)", quiet=quiet))
+        bars[0].advance()
+
+    try:
+        db = load_or_build_human(cache_dir, settings.hdb_frames, settings.hdb_seed,
+                                 variance=settings.hdb_variance, progress=progress)
+    finally:
+        for bar in bars:
+            bar.close()
+    return select_keys(db, settings.k, selector or settings.selector, rng=np.random.default_rng(0))
+
+
+def enrol_avatar(name: str, keys: KeyExpressions, settings: EnrolSettings,
+                 replacements: dict[int, np.ndarray] | None = None,
+                 export_dir: str | os.PathLike | None = None, quiet: bool = False) -> AvatarModel:
+    """The avatar database and model of one studio avatar (replacements: key index -> edited vertices)."""
+    from .avatar import studio_avatar
+
+    avatar = studio_avatar(name)
+    with Progress(keys.k, f"avatar {name}", quiet=quiet) as bar:
+        db = avatar_database(avatar, name, keys, replacements, progress=lambda i: bar.advance())
+    if export_dir is not None:
+        export_key_meshes(db, avatar, export_dir)
+    return build_avatar_model(avatar, db, variance=settings.avatar_variance)
+
+
+def ensure_avatars(names: Sequence[str], avatars_dir: str | os.PathLike, cache_dir: str | os.PathLike,
+                   settings: EnrolSettings, quiet: bool = False) -> list[AvatarModel]:
+    """Load each avatar from ``avatars_dir``; build (and save) the ones not there yet."""
+    out, keys = [], None
+    for name in names:
+        d = avatar_dir(avatars_dir, name)
+        if (d / "avatar.npz").is_file():
+            out.append(load_avatar(d))
+            continue
+        if keys is None:
+            keys = key_expressions(cache_dir, settings, quiet)
+        am = enrol_avatar(name, keys, settings, quiet=quiet)
+        save_avatar(am, d)
+        out.append(am)
+    first = out[0]
+    for am in out[1:]:
+        if am.weights.shape != first.weights.shape or not np.array_equal(am.weights, first.weights):
+            raise DataError(f"avatars {first.name!r} and {am.name!r} were built from different key "
+                            "expressions; rebuild them with the same --k and selector")
+    return out
+
+
+def describe_weights(w: np.ndarray, top: int = 3) -> str:
+    """'jaw_open 0.82, brow_lower 0.40' for an AU vector (n_aus,): the strongest action units."""
+    from facecast.studio.expressions import ACTION_UNITS
+
+    order = np.argsort(-np.asarray(w))[:top]
+    parts = [f"{ACTION_UNITS[i]} {w[i]:.2f}" for i in order if w[i] > 0.05]
+    return ", ".join(parts) if parts else "neutral"
+
+
+def fit_atm(CG: np.ndarray, CA: np.ndarray, method: str = "pcr") -> ATM:
+    """The linear ATM (n, m) from the key expressions' C_G (k, m) and C_A (k, n)."""
+    if method == "pcr":
+        return fit_pcr(CG, CA)
+    if method == "least_squares":
+        return fit_least_squares(CG, CA)
+    raise UsageError(f"unknown ATM method {method!r}; choose one of {', '.join(ATM_METHODS)}")
+
+
+@dataclass(frozen=True, eq=False)
+class Enrolment:
+    """The outcome of enrolling one player: the profile plus what it was made from."""
+
+    profile: PlayerProfile
+    database: GamerDatabase
+    captures: tuple[StereoCapture, ...]
+    located: tuple[Localised, ...]
+    fitted: tuple[Localised, ...] | None
+
+
+def synthetic_gamer(seed: int = 0):
+    """The studio's held-out gamer as (head, style): the same person and way of imitating for a seed."""
+    from facecast.studio.expressions import ACTION_UNITS
+
+    from .database import studio_head
+
+    head = studio_head(gamer_identity(seed))
+    return head, gamer_style(np.random.default_rng([seed, 77]), len(ACTION_UNITS))
+
+
+def stereo_cameras():
+    from facecast.studio.rig import paper_rig, stereo_pair
+
+    return stereo_pair(paper_rig()).cameras
+
+
+def capture_synthetic_keys(head, style: GamerStyle, weights: np.ndarray, rng: np.random.Generator,
+                           cameras=None, on_key: Callable[[int], None] | None = None) -> list[StereoCapture]:
+    """The synthetic gamer imitating each key expression (weights (k, n_aus)) in front of the stereo pair."""
+    cameras = cameras or stereo_cameras()
+    caps = []
+    for i, w in enumerate(weights):
+        if on_key is not None:
+            on_key(i)
+        caps.append(synthetic_capture(head, imitate(style, w, rng), cameras, rng))
+    return caps
+
+
+def enrol_player(player: str, avatars: Sequence[AvatarModel], captures: Sequence[StereoCapture],
+                 cache_dir: str | os.PathLike, settings: EnrolSettings, rng: np.random.Generator,
+                 fine_tune: str = "truth", work_dir: str | os.PathLike | None = None,
+                 confirm: Callable[[str], None] | None = None, method: str = "pcr",
+                 avatar_hashes: dict[str, str] | None = None, generic=None, quiet: bool = False) -> Enrolment:
+    """Localise every key-expression capture with the generic MOAAM, fine-tune, build the gamer model,
+    one ATM per avatar and the profile (not yet saved). ``generic`` overrides the cached generic model.
+
+    fine_tune: "truth" (synthetic gamer: landmarks replaced by the ground truth), "files" (.pts files in
+    work_dir that the user may correct; ``confirm`` is called with a prompt before they are read back) or
+    "none" (the generic fit as it is). With "truth" the generic fit still runs when settings.budget_warps
+    > 0, and its mean landmark error against the truth goes into the profile's info (budget 0 skips it).
+    """
+    if fine_tune not in FINE_TUNE:
+        raise UsageError(f"--fine-tune must be one of {', '.join(FINE_TUNE)}, got {fine_tune!r}")
+    if fine_tune == "files" and work_dir is None:
+        raise UsageError("--fine-tune files needs a work directory for the .pts files")
+    k = avatars[0].k
+    if len(captures) != k:
+        raise DataError(f"{len(captures)} captures for {k} key expressions")
+    fitted = None
+    if fine_tune != "truth" or settings.budget_warps > 0:
+        if generic is None:
+            with Progress(settings.generic_identities, "generic model", quiet=quiet) as bar:
+                generic = load_or_build_generic(cache_dir, settings.generic_identities,
+                                                settings.generic_expressions, settings.generic_seed,
+                                                progress=lambda i: bar.advance())
+        fitted = []
+        with Progress(k, "localising (generic MOAAM)", quiet=quiet) as bar:
+            for cap in captures:
+                opts = {} if settings.fit_init is None else {"init": settings.fit_init}
+                fitted.append(localise(generic, cap, rng, settings.budget_warps, settings.pop_size, **opts))
+                bar.advance()
+        fitted = tuple(fitted)
+    if fine_tune == "truth":
+        located = tuple(from_truth(c) for c in captures)
+    elif fine_tune == "none":
+        located = fitted
+    else:
+        for i, (cap, loc) in enumerate(zip(captures, fitted, strict=True)):
+            write_landmark_files(work_dir, i, cap, loc)
+        if confirm is not None:
+            confirm(f"correct the landmarks in {work_dir} (key*.pts, with the pictures next to them), "
+                    "then press Enter")
+        located = tuple(from_files(work_dir, i, cap) for i, cap in enumerate(captures))
+    gdb = build_gamer_database(captures, located, variance=settings.variance)
+    atms = {am.name: fit_atm(gdb.C_G, am.C_A, method) for am in avatars}
+    hashes = {f"{AVATAR_FILE_KEY}{name}": h for name, h in (avatar_hashes or {}).items()}
+    info = {"fine_tune": fine_tune, "k": k, "atm": method, "landmarks": gdb.source}
+    if fitted is not None and all(c.truth_landmarks2d is not None for c in captures):
+        px = [np.mean(np.linalg.norm(f.landmarks2d - c.truth_landmarks2d, axis=-1))
+              for f, c in zip(fitted, captures, strict=True)]
+        info["generic_fit_px"] = round(float(np.mean(px)), 3)
+    profile = PlayerProfile(player=player, gamer_model=gdb.model, atms=atms, ranges=make_ranges(gdb.C_G),
+                            key_CG=gdb.C_G, model_hashes=hashes, info=info)
+    return Enrolment(profile=profile, database=gdb, captures=tuple(captures), located=located, fitted=fitted)
+
+
+def avatar_file_hashes(avatars_dir: str | os.PathLike, names: Sequence[str]) -> dict[str, str]:
+    return {n: sha256_file(Path(avatar_dir(avatars_dir, n)) / "avatar.npz") for n in names}
+
+
+def save_enrolment(enrolment: Enrolment, profiles_dir: str | os.PathLike) -> Path:
+    return save_profile(enrolment.profile, profiles_dir)

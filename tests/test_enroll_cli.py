@@ -1,0 +1,56 @@
+"""`facecast enroll avatar|gamer|show` end to end at small sizes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from enroll import database
+from enroll.avatar import load_avatar
+from enroll.enrolment import synthetic_gamer
+from enroll.profile import load_profile
+from facecast.cli import main
+
+
+@pytest.fixture
+def dirs(tmp_path, monkeypatch):
+    # Studio heads take seconds each; the synthetic gamer's head doubles as the H-database actor here.
+    monkeypatch.setattr(database, "actor_head", lambda seed=0: synthetic_gamer(0)[0])
+    return {name: tmp_path / name for name in ("cache", "avatars", "profiles", "objs", "work")}
+
+
+def test_enroll_avatar_gamer_show(dirs, capsys):
+    small = ["--k", "6", "--hdb-frames", "40", "--cache", str(dirs["cache"]), "--avatars-dir",
+             str(dirs["avatars"]), "--quiet"]
+    assert main(["enroll", "avatar", "--avatar", "cartoon", "--export-obj", str(dirs["objs"])] + small) == 0
+    am = load_avatar(dirs["avatars"] / "cartoon")
+    assert am.k == 6 and len(list(dirs["objs"].glob("key_*.obj"))) == 6
+    out = capsys.readouterr().out
+    assert "cartoon" in out and "wrote" in out
+
+    assert main(["enroll", "gamer", "--player", "p1", "--synthetic", "--avatars", "cartoon", "--budget", "0",
+                 "--profiles", str(dirs["profiles"]), "--work", str(dirs["work"])] + small) == 0
+    out = capsys.readouterr().out
+    assert out.count("key expression ") == 6
+    assert len(list(dirs["work"].glob("key_*.png"))) == 6
+    p = load_profile(dirs["profiles"], "p1")
+    assert p.avatar_ids == ("cartoon",)
+    assert p.atms["cartoon"].n_avatar == am.C_A.shape[1]
+    assert p.model_hashes["avatar:cartoon"] and p.info["fine_tune"] == "truth"
+    np.testing.assert_array_equal(p.to_wire().atm("cartoon"), p.atms["cartoon"].A0)
+
+    assert main(["enroll", "show", "--player", "p1", "--profiles", str(dirs["profiles"])]) == 0
+    shown = capsys.readouterr().out
+    assert "player 'p1'" in shown and "avatar 'cartoon'" in shown and "pcr" in shown
+
+
+def test_enroll_errors_are_one_line(dirs, capsys):
+    assert main(["enroll", "show", "--player", "nobody", "--profiles", str(dirs["profiles"])]) == 2
+    err = capsys.readouterr().err
+    assert "no profile for player 'nobody'" in err and "Traceback" not in err
+    assert main(["enroll", "avatar", "--avatar", "dragon", "--cache", str(dirs["cache"])]) == 2
+    assert "unknown avatar 'dragon'" in capsys.readouterr().err
+    assert main(["enroll", "gamer", "--player", "p2", "--cameras", "0,2", "--cache", str(dirs["cache"]),
+                 "--k", "6", "--hdb-frames", "40", "--avatars", "cartoon", "--avatars-dir",
+                 str(dirs["avatars"]), "--profiles", str(dirs["profiles"])]) == 2
+    assert "--rig" in capsys.readouterr().err

@@ -1,0 +1,125 @@
+"""Gamer-database pieces: imitation style, triangulation, the two-camera frontal texture blend."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from enroll.database import frontal_camera
+from enroll.gamer import (
+    Localised,
+    StereoCapture,
+    blend_frontal,
+    blend_texture,
+    from_files,
+    frontal_reference,
+    gamer_style,
+    imitate,
+    pts_path,
+    triangulate,
+    write_landmark_files,
+)
+from facecast.aam.template import generic_face_template
+from facecast.errors import UsageError
+from facecast.gl.render import Light, render
+from facecast.mesh import Mesh
+from facecast.studio.rig import paper_rig, stereo_pair
+
+
+def test_imitation_is_seeded_scaled_and_clipped():
+    style = gamer_style(np.random.default_rng(1), 6)
+    w = np.array([[0.0, 0.5, 1.0, 0.2, 0.0, 0.9]] * 3)
+    a = imitate(style, w, np.random.default_rng(2))
+    b = imitate(style, w, np.random.default_rng(2))
+    c = imitate(style, w, np.random.default_rng(3))
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    assert a.min() >= 0.0 and a.max() <= 1.0
+    np.testing.assert_array_equal(a[:, [0, 4]], 0.0)  # what is not asked for stays off
+    quiet = imitate(gamer_style(np.random.default_rng(1), 6, noise=0.0), w, np.random.default_rng(2))
+    np.testing.assert_allclose(quiet, np.clip(w * style.scale, 0, 1))
+
+
+def test_triangulation_recovers_points_in_two_and_three_views():
+    rng = np.random.default_rng(4)
+    X = rng.normal(0.0, 0.05, (68, 3))
+    rig = paper_rig()
+    for cams in (stereo_pair(rig).cameras, rig.cameras):
+        lm = np.stack([c.project(X)[0] for c in cams])
+        np.testing.assert_allclose(triangulate(lm, cams), X, atol=1e-7)
+    with pytest.raises(UsageError):
+        triangulate(lm[:1], rig.cameras[:1])
+
+
+def _textured_plane_face():
+    """A flat face: the template's x, y at z = 0.05, on a textured quad behind... (the quad is the face)."""
+    t = generic_face_template()
+    lm = np.column_stack([t[:, 0], t[:, 1], np.full(68, 0.05)])
+    n = 40
+    ys, xs = np.mgrid[0:n, 0:n] / (n - 1)
+    v = np.column_stack([(xs.ravel() - 0.5) * 0.2, (0.5 - ys.ravel()) * 0.24, np.full(n * n, 0.05)])
+    faces = []
+    for r in range(n - 1):
+        for c in range(n - 1):
+            a = r * n + c
+            faces += [(a, a + n, a + 1), (a + 1, a + n, a + n + 1)]
+    uv = np.column_stack([xs.ravel(), 1.0 - ys.ravel()])
+    yy, xx = np.mgrid[0:256, 0:256]
+    tex = (128 + 80 * np.sin(xx / 9.0) * np.cos(yy / 13.0)).astype(np.uint8)
+    mesh = Mesh(vertices=v, faces=np.asarray(faces), uv=uv, texture=np.repeat(tex[..., None], 3, axis=2))
+    return mesh, lm
+
+
+def test_frontal_blend_matches_a_frontal_render():
+    mesh, lm = _textured_plane_face()
+    light = Light(direction=(0, 0, 1), intensity=0.0, ambient=1.0, specular=0.0)
+    cams = stereo_pair(paper_rig()).cameras
+    images = tuple(render(mesh, c, light).rgb for c in cams)
+    lm2 = np.stack([c.project(lm)[0] for c in cams])
+    cap = StereoCapture(images=images, cameras=cams)
+    ref = frontal_reference(lm, 128)
+    img, front = blend_frontal(cap, lm, lm2, ref)
+    front_cam = frontal_camera(lm, 128)
+    np.testing.assert_allclose(front, front_cam.project(lm)[0])
+    want = render(mesh, front_cam, light).rgb[..., 1].astype(float)
+    inner = ref.mask
+    assert inner.sum() > 2000
+    err = np.abs(img[inner].astype(float) - want[inner])
+    # Both cameras see the plane obliquely (12.5 degrees): resampling costs about a grey level.
+    assert np.median(err) < 2.0 and np.mean(err) < 3.0, (np.median(err), np.mean(err))
+    # A wrong correspondence (landmarks shifted by 4 px in one camera) is clearly worse.
+    bad, _ = blend_frontal(cap, lm, lm2 + [[[4.0, 0.0]], [[0.0, 0.0]]], ref)
+    assert np.mean(np.abs(bad[inner].astype(float) - want[inner])) > np.mean(err) + 3.0
+
+
+def test_blend_ignores_a_camera_that_sees_the_face_from_behind():
+    from facecast.geometry import rot_y
+
+    mesh, lm = _textured_plane_face()
+    R = rot_y(np.radians(-80.0))  # turned towards the left camera, past edge-on for the right one
+    mesh, lm = mesh.transformed(R, np.zeros(3)), lm @ R.T
+    light = Light(direction=(0, 0, 1), intensity=0.0, ambient=1.0, specular=0.0)
+    cams = stereo_pair(paper_rig()).cameras
+    images = [render(mesh, c, light).rgb for c in cams]
+    lm2 = np.stack([c.project(lm)[0] for c in cams])
+    ref = frontal_reference(lm @ rot_y(np.radians(80.0)).T, 96)
+    both = blend_texture(StereoCapture(images=tuple(images), cameras=cams), lm, lm2, ref)
+    images[1] = np.full_like(images[1], 255)
+    left_only = blend_texture(StereoCapture(images=tuple(images), cameras=cams), lm, lm2, ref)
+    np.testing.assert_allclose(both, left_only, atol=1e-3)
+    assert both.std() > 10.0
+
+
+def test_landmark_files_round_trip(tmp_path):
+    rng = np.random.default_rng(5)
+    cams = stereo_pair(paper_rig()).cameras
+    X = rng.normal(0.0, 0.05, (68, 3))
+    lm = np.stack([c.project(X)[0] for c in cams])
+    cap = StereoCapture(images=tuple(np.zeros((240, 320, 3), np.uint8) for _ in cams), cameras=cams)
+    write_landmark_files(tmp_path, 3, cap, Localised(landmarks2d=lm, world=X, source="fit"))
+    assert pts_path(tmp_path, 3, cams[0], 0).is_file()
+    assert pts_path(tmp_path, 3, cams[0], 0).with_suffix(".png").is_file()
+    back = from_files(tmp_path, 3, cap)
+    np.testing.assert_allclose(back.landmarks2d, lm, atol=1e-3)
+    np.testing.assert_allclose(back.world, X, atol=2e-4)
+    assert back.source == "files"
