@@ -190,7 +190,7 @@ def _capture_cameras(args, weights, show):
             if sys.stdin.isatty():
                 input("imitate it, hold still and press Enter ")
             cap = next(frames)
-            caps.append(StereoCapture(images=tuple(np.ascontiguousarray(im[..., ::-1]) for im in cap.images),
+            caps.append(StereoCapture(images=tuple(cap.images),  # the sources give RGB
                                       cameras=rig.cameras))
     return caps
 

@@ -8,12 +8,12 @@ coordinates are written one per vertex (``f a/a b/b c/c``) because facecast mesh
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from facecast import atomic
 from facecast.errors import DataError, UsageError
 
 
@@ -112,15 +112,8 @@ def write_obj(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
     path = Path(path)
     text = format_obj(vertices, faces, uv, comment)
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+        atomic.write_text(path, text)
     except OSError as exc:
-        raise UsageError(f"cannot write mesh file {path}: {exc.strerror}") from None
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except OSError as exc:
-        Path(tmp).unlink(missing_ok=True)
         raise UsageError(f"cannot write mesh file {path}: {exc.strerror}") from None
 
 

@@ -82,8 +82,19 @@ def appearance_ranges(CG: np.ndarray, sigmas: float = RANGE_SIGMAS, bits: int = 
 
 
 def make_ranges(CG: np.ndarray, sigmas: float = RANGE_SIGMAS) -> Ranges:
-    """Frame quantisation for a gamer: 16-bit pose over POSE_LO..POSE_HI, 8-bit appearance from CG (k, m)."""
-    return Ranges(QuantRange.build(POSE_LO, POSE_HI, 16), appearance_ranges(CG, sigmas))
+    """Frame quantisation for a gamer: 16-bit pose over POSE_LO..POSE_HI; appearance from CG (k, m)
+    at 16 bits when the whole Frame still fits the 64-byte budget, else 8 bits.
+
+    8 bits over ±4σ leave a worst-case error of σ/64, which measured up to a third of the tracking
+    noise; 16 bits make it negligible wherever the budget allows (up to ~14 parameters)."""
+    from protocol.codec import frame_size_bound
+    from protocol.limits import FRAME_BUDGET_BYTES
+
+    pose = QuantRange.build(POSE_LO, POSE_HI, 16)
+    wide = Ranges(pose, appearance_ranges(CG, sigmas, bits=16))
+    if frame_size_bound(wide) <= FRAME_BUDGET_BYTES:
+        return wide
+    return Ranges(pose, appearance_ranges(CG, sigmas))
 
 
 @dataclass(frozen=True, eq=False)

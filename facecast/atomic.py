@@ -15,16 +15,16 @@ from typing import IO
 def atomic_open(path: str | os.PathLike, mode: str = "wb", perms: int | None = None) -> Iterator[IO]:
     """Open a temporary file next to ``path``; on a clean exit it replaces ``path``.
 
-    mode: "wb" or "w" (text, UTF-8); perms: file mode set before anything is written (e.g. 0o600
-    for secrets). On any exception the temporary file is removed and ``path`` is untouched.
+    mode: "wb" or "w" (text, UTF-8); perms: file mode set before anything is written (default
+    0o644, as a plain ``open`` would give; 0o600 for secrets). On any exception the temporary file
+    is removed and ``path`` is untouched.
     """
     if mode not in ("wb", "w"):
         raise ValueError(f"atomic_open writes only ('wb' or 'w'), got {mode!r}")
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        if perms is not None:
-            os.fchmod(fd, perms)
+        os.fchmod(fd, 0o644 if perms is None else perms)
         kwargs = {"encoding": "utf-8"} if mode == "w" else {}
         with os.fdopen(fd, mode, **kwargs) as fh:
             yield fh

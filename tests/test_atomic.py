@@ -19,6 +19,7 @@ def test_success_replaces_and_failure_keeps_the_old_file(tmp_path):
     assert os.listdir(tmp_path) == ["f.txt"]
     atomic.write_bytes(target, b"new")
     assert target.read_bytes() == b"new"
+    assert stat.S_IMODE(target.stat().st_mode) == 0o644  # others may read models and pictures
 
 
 def test_permissions_are_set_before_writing(tmp_path):

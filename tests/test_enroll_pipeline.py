@@ -31,6 +31,8 @@ from enroll.obj import read_obj, write_obj
 from enroll.profile import load_profile, save_profile
 from facecast.errors import DataError, UsageError
 from facecast.studio.avatars import make_avatar
+from protocol.codec import frame_size_bound
+from protocol.limits import FRAME_BUDGET_BYTES
 
 SMALL = EnrolSettings(k=8, hdb_frames=80, hdb_variance=0.995, generic_identities=2, generic_expressions=2,
                       budget_warps=0, pop_size=30)
@@ -150,7 +152,9 @@ def test_end_to_end_enrolment(tmp_path, gamer, cache, keys, cartoon_model):
     rel = np.linalg.norm(atm.apply(CG) - cartoon_model.C_A) / np.linalg.norm(cartoon_model.C_A)
     assert rel < 0.35, rel
     codes = [p.ranges.appearance.quantize(c) for c in CG]
-    assert all(np.all((c > 0) & (c < 255)) for c in codes)
+    top = 2 ** p.ranges.appearance.bits - 1
+    assert all(np.all((c > 0) & (c < top)) for c in codes)  # the key expressions sit inside the ranges
+    assert frame_size_bound(p.ranges) <= FRAME_BUDGET_BYTES
     save_profile(p, tmp_path)
     q = load_profile(tmp_path, "gamer1")
     np.testing.assert_array_equal(q.atms["cartoon"].A0, atm.A0)

@@ -67,7 +67,7 @@ def test_synthetic_gamer_streams_to_a_renderer(tmp_path, router_endpoint, enroll
     assert len(drawn) >= 5, r_err
     A0 = profile.to_wire().atm("cartoon")
     ranges = profile.ranges.appearance
-    tol = float(np.max(ranges.hi - ranges.lo) / 255.0) + 1e-9  # one 8-bit step at the widest
+    tol = (ranges.hi - ranges.lo) / (2.0 ** ranges.bits - 1) + 1e-9  # one quantisation step
     checked = 0
     for d in drawn:
         assert d["player"] == "gamer1" and d["avatar"] == "cartoon"
@@ -78,7 +78,7 @@ def test_synthetic_gamer_streams_to_a_renderer(tmp_path, router_endpoint, enroll
             lo, hi = profile.ranges.appearance.lo, profile.ranges.appearance.hi
             a = np.clip(fitted[seq - 1], lo, hi)
             b = np.clip(fitted[seq], lo, hi)
-            assert np.max(np.abs(c_g - _closest_on_segment(c_g, a, b))) <= tol
+            assert np.all(np.abs(c_g - _closest_on_segment(c_g, a, b)) <= tol)
             checked += 1
     assert checked >= 3
     stats = json.loads((tmp_path / "renderer.json").read_text())
