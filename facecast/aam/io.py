@@ -57,7 +57,7 @@ def save_arrays(path: str | os.PathLike, arrays: dict[str, np.ndarray], meta: di
     for name, value in arrays.items():
         if name == MANIFEST or not name.isidentifier():
             raise ModelFileError(f"array name {name!r} is not allowed in a model file")
-        arr = np.ascontiguousarray(value)
+        arr = np.require(value, requirements="C")  # keeps 0-d arrays 0-d
         if arr.dtype.kind not in ALLOWED_KINDS:
             raise ModelFileError(f"array {name!r} has dtype {arr.dtype}; only numeric arrays are stored")
         clean[name] = arr
