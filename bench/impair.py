@@ -278,7 +278,7 @@ def impair(parser):
     parser.add_argument("--size", default="800x600", help="avatar image size WxH")
     parser.add_argument("--levels", default=None,
                         help="comma-separated level names (default: all: "
-                             + ", ".join(level.name for level in LEVELS) + ")")
+                             + ", ".join(level.name for level in LEVELS).replace("%", "%%") + ")")
     parser.add_argument("--seed", type=int, default=0)
 
     def run(args) -> int:
