@@ -22,7 +22,7 @@ import numpy as np
 
 from facecast.errors import UsageError
 
-from .stream import N_APPEARANCE, bench_profile, studio_avatar
+from .stream import N_APPEARANCE, bench_profile, start_router_thread, studio_avatar
 
 SESSION_PREFIX = "impair"
 PLAYER = "p00"
@@ -183,22 +183,11 @@ def _wait(conn, timeout: float, what: str):
 def run_impair(levels: tuple[Impairment, ...], seconds: float, rate: float, render_fps: float,
                size: tuple[int, int], seed: int, delay: float | None = None) -> dict:
     """Run every level in turn; ``delay``: the playout delay (s), None for the renderer's default."""
-    import socket
-
     from services.renderer.draw import AvatarDrawer
     from services.renderer.service import RendererConfig, RendererService
-    from services.router import router_config, run_router
     from services.transport import ZenohBus, zenoh_config
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
-    stop_router, up = threading.Event(), threading.Event()
-    router = threading.Thread(target=run_router, args=(router_config([endpoint]), stop_router,
-                                                      lambda _e: up.set()), daemon=True)
-    router.start()
-    if not up.wait(20):
-        raise UsageError("the benchmark's router did not start")
+    endpoint, stop_router, router = start_router_thread()
     avatar = studio_avatar()
     ctx = mp.get_context("spawn")
     conn, child_conn = ctx.Pipe()

@@ -117,23 +117,27 @@ class World:
     sent: object
 
 
-def start_world(k: int, rate: float, seconds: float, seed: int) -> World:
-    """Start a router on a free loopback port and k players (waiting for ``world.go``)."""
+def start_router_thread() -> tuple[str, threading.Event, threading.Thread]:
+    """A zenoh router on a free loopback port, in a thread: (endpoint, stop event, thread)."""
     import socket
 
     from services.router import router_config, run_router
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    endpoint = f"tcp/127.0.0.1:{port}"
-    stop_router = threading.Event()
-    up = threading.Event()
+        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    stop_router, up = threading.Event(), threading.Event()
     router = threading.Thread(target=run_router, args=(router_config([endpoint]), stop_router,
                                                       lambda _e: up.set()), daemon=True)
     router.start()
     if not up.wait(20):
         raise UsageError("the benchmark's router did not start")
+    return endpoint, stop_router, router
+
+
+def start_world(k: int, rate: float, seconds: float, seed: int) -> World:
+    """Start a router on a free loopback port and k players (waiting for ``world.go``)."""
+    endpoint, stop_router, router = start_router_thread()
     avatar = studio_avatar()
     ctx = mp.get_context("spawn")
     ready, go, sent = ctx.Event(), ctx.Event(), ctx.Value("l", 0)

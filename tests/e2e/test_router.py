@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 import pytest
-from e2e_helpers import free_port, wait_for
+from e2e_helpers import free_port, start_router, wait_for
 
 from facecast.errors import NetworkError
 from protocol import (
@@ -40,25 +40,10 @@ def client(endpoint):
     return ZenohBus.open(zenoh_config(connect=[endpoint], mode="client"))
 
 
-def start_router_process(endpoint):
-    proc = subprocess.Popen([sys.executable, "-m", "facecast.cli", "router", "--listen", endpoint],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    lines = []
-    reader = threading.Thread(target=lambda: lines.append(proc.stdout.readline()), daemon=True)
-    reader.start()
-    reader.join(30)
-    if not lines or "listening on" not in lines[0]:
-        proc.kill()
-        out, err = proc.communicate()
-        pytest.fail(f"router did not start: {lines} {err}")
-    assert endpoint in lines[0]
-    return proc
-
-
 @pytest.fixture
 def router_process():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = start_router_process(endpoint)
+    proc = start_router(endpoint)
     try:
         yield endpoint
     finally:
