@@ -6,7 +6,8 @@ camera, SOAAM fits the centre camera alone; both are scored against the centre c
 (same frames, warps counted the same way). ``moaam_tracking`` tracks a ``gamer`` sequence with a
 person-specific model built from the gamer's calm, frontal script frames. Prints and writes JSON; writes
 a CED plot and a strip of fitted frames (centre camera; red: truth, green: MOAAM projected, orange: SOAAM) and
-``kernel``: microseconds per warp of each objective kernel. Timings are reported, never asserted.
+``kernel``: microseconds per warp of each objective kernel; the headline speeds ``kernel_us_per_warp``,
+``tracking_ms_median`` and ``generic_ms_median``. Timings are reported, never asserted.
 """
 
 from __future__ import annotations
@@ -41,6 +42,9 @@ class FitBenchOptions:
     depth: bool = True
     init: str = "coarse"
     detrend: bool = True
+    track_budget: int | None = None
+    track_pop: int | None = None
+    track_pixel_step: int | None = None
     work: str = ".cache/bench-fit"
     out: str | None = None
 
@@ -193,6 +197,11 @@ def main(o: FitBenchOptions) -> dict:
     first = frames[0]["centre"]
     result["kernel"] = kernel_timing(model, tables, _gray(first.image, 0.0, rng), first.camera, rng)
     result["moaam_tracking"] = _tracking(o, work, rng, build_from_samples, TrainingSample, track_frame)
+    # The headline speed figures (one core): the default kernel per warp at the model's reference frame,
+    # the median tracked stereo frame, the median generic MOAAM stereo frame.
+    result["kernel_us_per_warp"] = result["kernel"]["numba_us_per_warp"]
+    result["tracking_ms_median"] = result["moaam_tracking"].get("ms_per_frame_median_tracked", float("nan"))
+    result["generic_ms_median"] = result["moaam"]["ms_per_frame_median"]
 
     ced = out / "fit_ced.png"
     plots = [metrics.render_ced({f"{k} GTE_mean": [x[0] for x in rows[k]] for k in rows}, "GTE_mean"),
@@ -223,8 +232,27 @@ def kernel_timing(model, tables, image: np.ndarray, camera, rng: np.random.Gener
             best = min(best, time.perf_counter() - t)
         timing[f"{kernel}_us_per_warp"] = best / len(X) * 1e6
     timing["speedup_numba_vs_numpy"] = timing["numpy_us_per_warp"] / timing["numba_us_per_warp"]
+    from facecast.fit.objective import evaluate, stack_images
+
+    stack = stack_images([image, image[:, ::-1]])  # two cameras' images: the texture is shared
+    evaluate(tables, X, stack, [camera, camera])
+    best = np.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        evaluate(tables, X, stack, [camera, camera])
+        best = min(best, time.perf_counter() - t)
+    timing["numba_two_cameras_us_per_warp"] = best / (2 * len(X)) * 1e6
     timing["reference_frame_pixels"] = int(model.ref.n_pixels)
     return timing
+
+
+def track_settings(o: FitBenchOptions):
+    """The tracker's defaults with the options' overrides."""
+    from facecast.fit.tracker import TrackSettings
+
+    over = {k: v for k, v in (("budget_warps", o.track_budget), ("pop_size", o.track_pop),
+                              ("pixel_step", o.track_pixel_step)) if v is not None}
+    return TrackSettings(**over)
 
 
 def _tracking(o: FitBenchOptions, work: Path, rng, build_from_samples, TrainingSample, track_frame) -> dict:
@@ -233,6 +261,7 @@ def _tracking(o: FitBenchOptions, work: Path, rng, build_from_samples, TrainingS
     from facecast.fit.objective import KernelTables
     from facecast.studio.datasets import DatasetOptions, read_dataset
 
+    settings = track_settings(o)
     gopt = DatasetOptions("gamer", seed=o.seed, frames=o.gamer_frames, angle_deg=o.rig_angle)
     gdir = _dataset(work / f"gamer_s{o.seed}_f{o.gamer_frames}_a{o.rig_angle:g}", gopt)
     frames = _frames(read_dataset(gdir))
@@ -250,7 +279,7 @@ def _tracking(o: FitBenchOptions, work: Path, rng, build_from_samples, TrainingS
         left, centre, right = views["left"], views["centre"], views["right"]
         imgs = [_gray(v.image, o.noise, rng) for v in (left, right)]
         res = track_frame(model, imgs, [left.camera, right.camera], prior, rng=rng, tables=tables,
-                          depth=o.depth)
+                          depth=o.depth, settings=settings)
         pred = project_result(tables, res, centre.camera)
         gm, gx = metrics.gte(pred, centre.landmarks2d, _frontal_d_eye(centre))
         gm_all.append(float(gm))
@@ -264,7 +293,11 @@ def _tracking(o: FitBenchOptions, work: Path, rng, build_from_samples, TrainingS
     out = _summary(np.array(gm_all), np.array(gx_all), np.array(nme_all), np.array(ms), np.array(warps),
                    np.array(yaws))
     first = ms[0] if ms else 0.0
+    tracked = [m for m, w in zip(ms, warps, strict=True) if w <= settings.budget_warps + 2]
     out.update({"train_frames": len(train), "reinitialised": reinit,
+                "settings": {"budget_warps": settings.budget_warps, "pop_size": settings.pop_size,
+                             "pixel_step": settings.pixel_step},
+                "ms_per_frame_median_tracked_only": float(np.median(tracked)) if tracked else float("nan"),
                 "ms_per_frame_median_tracked": float(np.median(ms[1:])) if len(ms) > 1 else first})
     return out
 
@@ -289,6 +322,10 @@ def fit(parser: argparse.ArgumentParser):
                         help="generic start: the coarse stereo template search, or uniform in the search box")
     parser.add_argument("--no-detrend", dest="detrend", action="store_false",
                         help="z-scored textures in the objective instead of removing a shading plane")
+    parser.add_argument("--track-budget", type=int, default=None, help="tracking warps per frame")
+    parser.add_argument("--track-pop", type=int, default=None, help="tracking population")
+    parser.add_argument("--track-pixel-step", type=int, default=None,
+                        help="tracking samples every N-th reference pixel")
     parser.add_argument("--work", default=".cache/bench-fit", help="dataset and model cache folder")
     parser.add_argument("--out", default=None, help="folder for the PNGs (default: next to --json)")
 

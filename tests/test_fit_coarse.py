@@ -159,3 +159,15 @@ def test_generic_fit_reports_the_plain_objective(model, tables, rig):
     np.testing.assert_allclose(res.errors, plain, atol=1e-9)
     off = fitter.fit_frame(model, imgs, stereo, rng=np.random.default_rng(1), highpass=None, **kw)
     assert not np.array_equal(res.x, off.x)
+
+
+def test_coarse_yaw_first_search_agrees_with_the_exhaustive_one(model, tables, rig):
+    x, frame = _turned_frame(model, rig, 30.0, (0.01, 0.0), 2)
+    stereo = [rig.cameras[0], rig.cameras[2]]
+    imgs = [frame.images[0], frame.images[2]]
+    full = coarse.coarse_candidates(model, tables, imgs, stereo, n_best=3, keep_yaws=None)
+    every = coarse.coarse_candidates(model, tables, imgs, stereo, n_best=3, keep_yaws=len(coarse.COARSE_YAWS))
+    assert [f.pose for f in every] == [f.pose for f in full]
+    quick = coarse.coarse_candidates(model, tables, imgs, stereo, n_best=1, keep_yaws=3)[0]
+    assert quick.score <= full[0].score + 1e-12
+    assert abs(quick.yaw - x[tables.n_params + 1]) <= np.radians(16.0)

@@ -124,3 +124,68 @@ def test_hiding_the_face_does_not_pay(setup):
     turned[tables.n_params + 1] = np.radians(85.0)  # the face turned away: few pixels left to match
     F = ob.evaluate(tables, np.array([x, turned]), frame.images, cams).F
     assert F[0].sum() < F[1].sum()
+
+
+@pytest.mark.parametrize("detrend", [True, False])
+def test_compiled_finish_equals_numpy_finish(setup, detrend):
+    _, cams, frame, tables, X = setup
+    mom = ob._numba_moments(tables, ob.stack_images(frame.images), cams, X)
+    mom = np.ascontiguousarray(mom.reshape(-1, ob.N_MOMENTS))
+    mom = np.vstack([mom, np.zeros((1, 15))])  # nothing visible
+    ref = ob._finish(mom, tables.n_pixels, 0.15, detrend)
+    got = np.empty(len(mom))
+    ob._finish_numba(mom, tables.n_pixels, 0.15, detrend, got)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-9)
+
+
+def test_stacked_images_equal_per_camera_calls(setup):
+    _, cams, frame, tables, X = setup
+    stacked = ob.evaluate(tables, X, ob.stack_images(frame.images), cams)
+    listed = ob.evaluate(tables, X, list(frame.images), cams)
+    per_cam = [ob.camera_errors(tables, im, cam, X) for im, cam in zip(frame.images, cams, strict=True)]
+    np.testing.assert_array_equal(stacked.F, listed.F)
+    np.testing.assert_allclose(stacked.F, np.column_stack([e for e, _ in per_cam]), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(stacked.n_visible, np.column_stack([v for _, v in per_cam]))
+
+
+def test_subsampled_tables_keep_a_checkerboard_and_kernels_agree(setup):
+    model, cams, frame, tables, X = setup
+    assert ob.subsample_tables(tables, 1) is tables
+    half = ob.subsample_tables(tables, 2)
+    assert ob.subsample_tables(tables, 2) is half  # cached
+    xy = np.round(half.pixel_xy).astype(int)
+    assert np.all((xy.sum(axis=1) % 2) == 0)
+    assert abs(half.n_pixels - tables.n_pixels / 2) < 0.05 * tables.n_pixels
+    np.testing.assert_array_equal(np.diff(half.tri_start).sum(), half.n_pixels)
+    np.testing.assert_allclose(ob.model_texture(half, X[:3, : half.n_params]),
+                               model.texture(X[:3, : half.n_params])[:, half.order], atol=1e-4)
+    ref = ob.evaluate(half, X, frame.images, cams, kernel="numpy")
+    got = ob.evaluate(half, X, frame.images, cams)
+    np.testing.assert_allclose(got.F, ref.F, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(got.n_visible, ref.n_visible)
+    full = ob.evaluate(tables, X, frame.images, cams)
+    seen = full.n_visible > 0
+    assert np.all(got.n_visible[seen] < full.n_visible[seen]) and not np.allclose(got.F, full.F)
+    # the subsampled objective still ranks the truth first
+    x = np.concatenate([frame.C, frame.P])
+    F = ob.evaluate(half, np.vstack([x, X[1:]]), frame.images, cams).F.sum(axis=1)
+    assert np.argmin(F[:-1]) == 0
+    with pytest.raises(UsageError):
+        ob.subsample_tables(tables, 0)
+
+
+def test_face_crossing_the_image_border_matches_the_reference(setup):
+    """Triangles partly outside the image take the checked path; the whole population still equals the
+    plain definition."""
+    model, cams, frame, tables, X = setup
+    shifted = X.copy()
+    shifted[:, tables.n_params + 3] += np.linspace(0.0, 0.25, len(X))  # slide the face off the image
+    for k, cam in enumerate(cams):
+        plain = ob.reference_errors(model, frame.images[k], cam, shifted[:12])
+        fast, _ = ob.camera_errors(tables, frame.images[k], cam, shifted[:12])
+        np.testing.assert_allclose(fast, plain, rtol=0, atol=1e-5)
+    ref = ob.evaluate(tables, shifted, frame.images, cams, kernel="numpy")
+    got = ob.evaluate(tables, shifted, frame.images, cams)
+    np.testing.assert_allclose(got.F, ref.F, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(got.n_visible, ref.n_visible)
+    assert got.n_visible.min() < 0.9 * got.n_visible.max()

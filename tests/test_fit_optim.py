@@ -158,3 +158,26 @@ def test_switch_to_single_objective_continues_same_population():
     assert np.all(np.diff(sub.F[:, 0]) >= 0)  # one objective: rank order is objective order
     with pytest.raises(UsageError):
         nsga2.nsga2_tell(state, state.X, state.F[:, :1])
+
+
+@pytest.mark.parametrize("n,m,integer", [(1, 2, False), (2, 3, False), (60, 2, False), (80, 2, True),
+                                         (50, 3, True), (40, 1, True)])
+def test_compiled_rank_and_crowding_equal_the_numpy_pieces(n, m, integer):
+    rng = np.random.default_rng(n * 10 + m)
+    F = rng.integers(0, 4, size=(n, m)).astype(float) if integer else rng.random((n, m))
+    if n > 5:
+        F[3, 0] = np.nan
+        F[4] = np.inf
+    ranks, crowd = nsga2.rank_and_crowding(F)
+    ref_ranks, ref_crowd = nsga2.rank_and_crowding_reference(F)
+    np.testing.assert_array_equal(ranks, ref_ranks)
+    np.testing.assert_allclose(crowd, ref_crowd, rtol=1e-12, atol=0)
+
+
+def test_first_occurrence_equals_numpy_unique():
+    rng = np.random.default_rng(3)
+    X = rng.integers(0, 3, size=(60, 4)).astype(float)
+    _, first = np.unique(X, axis=0, return_index=True)
+    expected = np.zeros(len(X), dtype=bool)
+    expected[first] = True
+    np.testing.assert_array_equal(ga.first_occurrence(X), expected)

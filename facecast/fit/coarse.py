@@ -27,6 +27,11 @@ COARSE_PITCHES = tuple(np.radians([-15.0, 0.0, 15.0]))
 COARSE_SCALES = (0.92, 1.0, 1.08)
 HIGHPASS_SIGMA = 3.0  # pixels at the search's resolution: removes shading, keeps eyes, brows, mouth
 GRID_STEP = 0.004  # metres between position hypotheses
+# The yaw-first coarse search (see coarse_candidates) keeps this many yaws. On the generic yaw sweep it kept
+# the stereo (MOAAM) accuracy and cost single-camera (SOAAM) frames some, so the fitter uses it with two or
+# more cameras only (STEREO_KEEP_YAWS).
+KEEP_YAWS = None
+STEREO_KEEP_YAWS = 5
 
 
 @dataclass(frozen=True)
@@ -111,12 +116,14 @@ def coarse_search(model, tables, images: Sequence[np.ndarray], cameras: Sequence
 def coarse_candidates(model, tables, images: Sequence[np.ndarray], cameras: Sequence[Camera], *,
                       n_best: int = 3, yaws=COARSE_YAWS, pitches=COARSE_PITCHES, scales=COARSE_SCALES,
                       depths=None,
-                      downsample: int = 2, grid_step: float = GRID_STEP, margin: float = 0.05
-                      ) -> list[CoarsePose]:
+                      downsample: int = 2, grid_step: float = GRID_STEP, margin: float = 0.05,
+                      keep_yaws: int | None = KEEP_YAWS) -> list[CoarsePose]:
     """The ``n_best`` best hypotheses, best first, each the best position for its own yaw and pitch
     (so they differ in angles). ``depths``: None for the pivot prior, else a sequence of centroid
     depths (world z, metres) to search. Pure and deterministic; costs no warps (one correlation map
-    per camera and angle pair)."""
+    per camera and angle pair). ``keep_yaws``: search every yaw at the middle pitch and scale first,
+    then all pitches and scales only at the ``keep_yaws`` best yaws (about a third of the correlation
+    maps for the defaults); None: every combination."""
     from .fitter import pixel_to_plane
 
     cameras = list(cameras)
@@ -137,9 +144,10 @@ def coarse_candidates(model, tables, images: Sequence[np.ndarray], cameras: Sequ
     gy = np.arange(lo[1], hi[1] + 1e-9, grid_step)
     GX, GY = np.meshgrid(gx, gy)
     grid = np.column_stack([GX.ravel(), GY.ravel()])
-    found = []
     projected: dict = {}  # centroid depths -> (points, per-camera (pixels, in front)), shared by the angles
-    for j, (yaw, pitch, scale) in enumerate(angles):
+
+    def score(j):
+        yaw, pitch, scale = angles[j]
         zs = (float(face_offset(yaw, pitch)[2]),) if depths is None else tuple(float(z) for z in depths)
         if zs not in projected:
             pts = np.vstack([np.column_stack([grid, np.full(len(grid), z)]) for z in zs])  # (n_h, 3)
@@ -164,12 +172,28 @@ def coarse_candidates(model, tables, images: Sequence[np.ndarray], cameras: Sequ
             total[ok] += res[iy[ok], ix[ok]]
             total[~ok] -= 1.0
         if n_used == 0:
-            continue
+            return None
         i = int(np.argmax(total))
         c = points[i]
-        found.append(CoarsePose(centroid=(float(c[0]), float(c[1]), float(c[2])), yaw=yaw, pitch=pitch,
-                                score=float(total[i] / len(cameras)),
-                                pose=(pitch, yaw, 0.0, float(c[0]), float(c[1]), scale, float(c[2]))))
+        return CoarsePose(centroid=(float(c[0]), float(c[1]), float(c[2])), yaw=yaw, pitch=pitch,
+                          score=float(total[i] / len(cameras)),
+                          pose=(pitch, yaw, 0.0, float(c[0]), float(c[1]), scale, float(c[2])))
+
+    scored: dict = {}
+    if keep_yaws is None or keep_yaws >= len(yaws):
+        todo = range(len(angles))
+    else:  # the yaws first, at the middle pitch and scale; then every pitch and scale at the best few
+        mid_p = float(pitches[int(np.argmin(np.abs(np.asarray(pitches, dtype=np.float64))))])
+        mid_s = float(scales[int(np.argmin(np.abs(np.asarray(scales, dtype=np.float64) - 1.0)))])
+        for j, (_, pitch, scale) in enumerate(angles):
+            if pitch == mid_p and scale == mid_s:
+                scored[j] = score(j)
+        ranked = sorted((f for f in scored.values() if f is not None), key=lambda f: -f.score)
+        best_yaws = {f.yaw for f in ranked[:max(int(keep_yaws), 1)]}
+        todo = [j for j, a in enumerate(angles) if a[0] in best_yaws and j not in scored]
+    for j in todo:
+        scored[j] = score(j)
+    found = [scored[j] for j in sorted(scored) if scored[j] is not None]
     if not found:
         raise UsageError("the coarse search found no camera that sees a face-sized region; check the cameras")
     found.sort(key=lambda f: -f.score)

@@ -6,7 +6,9 @@ Chromosome ``[C..., P...]``: C within ±3σ of the model, P = [θx, θy, θz, tx
 
 A generic fit (no prior) starts by default from :func:`facecast.fit.coarse.coarse_search`: the mean
 face drawn at several yaws and pitches, matched in all cameras jointly, gives a pose (with tz from a
-head turning about the neck), and the optimiser searches a small box around it. The search compares
+head turning about the neck), and the optimiser searches a small box around it. With two or more
+cameras the coarse search tries every yaw first and all pitches and scales only at the best
+``coarse.STEREO_KEEP_YAWS`` of them. The search compares
 high-passed textures (:func:`highpass_tables`), which ignore the shading that a weak generic model
 otherwise matches to any smooth skin or background. ``init="box"`` keeps the older start: uniform in
 a box from a face detector (OpenCV's Haar cascade when the installed OpenCV ships it, else
@@ -25,7 +27,7 @@ import numpy as np
 from ..errors import UsageError
 from ..geometry import Camera
 from . import ga, nsga2
-from .objective import KernelTables, evaluate, geometry
+from .objective import KernelTables, evaluate, geometry, stack_images, subsample_tables
 from .switch import YAW_GENE, decide
 
 MODES = ("moaam", "soaam")
@@ -297,7 +299,7 @@ def fit_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], *,
               switch_after: int | None = None, ops: ga.Operators = FIT_OPS,
               tables: KernelTables | None = None, min_visible: float = 0.15, refine: bool = False,
               kernel: str = "numba", depth: bool = False, init: str = "coarse",
-              detrend: bool = True, highpass: float | str | None = "auto") -> FitResult:
+              detrend: bool = True, highpass: float | str | None = "auto", pixel_step: int = 1) -> FitResult:
     """Fit the model to one synchronised frame.
 
     images: one (H, W) uint8 grayscale image per camera; cameras: calibrated, in the rig frame.
@@ -319,6 +321,9 @@ def fit_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], *,
     highpass: the search compares high-passed textures (sigma in reference-frame pixels, see
     :func:`highpass_tables`); "auto": HIGHPASS_SIGMA for generic fits (no ``prior``), None for tracked
     ones. The reported ``errors`` are always those of the plain objective, comparable between fits.
+    pixel_step: the search samples every ``pixel_step``-th reference pixel (see
+    :func:`objective.subsample_tables`; 2: half of them, each warp about twice as fast); the reported
+    errors use all of them.
     """
     t0 = time.perf_counter()
     if mode not in MODES:
@@ -341,6 +346,7 @@ def fit_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], *,
                                                                                                strict=True)]
     else:
         search_tables, search_images = tables, images
+    search_tables = subsample_tables(search_tables, pixel_step)
     coarse_x = None
     warps = 0
     if box is None and prior is None and init == "coarse":
@@ -373,6 +379,7 @@ def fit_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], *,
     multi = mode == "moaam" and len(cameras) > 1
     region = "R1"
     history: list[float] = []
+    stacked: dict = {}
     if multi:
         state = nsga2.nsga2_init(box.low, box.high, pop_size, rng, seed=seed, seed_sigma=seed_sigma, ops=ops)
     else:
@@ -382,9 +389,10 @@ def fit_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], *,
         sigma = SIGMA_START * (SIGMA_END / SIGMA_START) ** frac
         state = replace(state, ops=replace(ops, mutation_sigma=sigma))
         X = nsga2.nsga2_ask(state, rng) if multi else ga.ga_ask(state, rng)
-        ev = evaluate(search_tables, X, [search_images[k] for k in active], [cameras[k] for k in active],
-                      min_visible,
-                      kernel, detrend)
+        if active not in stacked:  # the active cameras' images, stacked once for the fused kernel
+            stacked[active] = _stacked([search_images[k] for k in active], kernel)
+        ev = evaluate(search_tables, X, stacked[active], [cameras[k] for k in active], min_visible, kernel,
+                      detrend)
         warps += ev.warps
         if multi:
             state = nsga2.nsga2_tell(state, X, ev.F)
@@ -434,6 +442,14 @@ def fit_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], *,
                      tz=float(best[n_c + 6]) if depth else 0.0, depth_gene=depth)
 
 
+def _stacked(images: list, kernel: str):
+    """The images as the fused kernel takes them (see :func:`objective.stack_images`), else the list."""
+    if kernel != "numba":
+        return images
+    stack = stack_images(images)
+    return images if stack is None else stack
+
+
 def highpass_tables(model, tables: KernelTables, sigma: float) -> KernelTables:
     """The tables with the model texture high-passed: each of M(C)'s components (mean and basis, affine
     in C, so M(C) itself is filtered) minus its Gaussian blur (sigma in reference-frame pixels, the
@@ -476,13 +492,14 @@ def _coarse_start(model, tables, images, cameras, rng, min_visible, kernel, detr
                   search_images):
     """The coarse search's start: (seed chromosome (d,), search box, seed spread (d,), warps used).
     The candidates are probed on the search objective (``search_tables``, ``search_images``)."""
-    from .coarse import coarse_candidates
+    from .coarse import STEREO_KEEP_YAWS, coarse_candidates
 
     n_c = tables.n_params
     c_std = np.asarray(model.c_std, dtype=np.float64)
     whole = search_box(model, cameras, None, use_detector=False, depth=True)
     sigma = np.concatenate([INIT_C_SIGMAS * c_std, COARSE_SEED])
-    cands = coarse_candidates(model, tables, images, cameras, n_best=COARSE_CANDIDATES)
+    keep = STEREO_KEEP_YAWS if len(cameras) > 1 else None
+    cands = coarse_candidates(model, tables, images, cameras, n_best=COARSE_CANDIDATES, keep_yaws=keep)
     x0 = np.clip(np.concatenate([np.zeros(n_c), cands[0].pose]), whole.low, whole.high)
     warps = 0
     if len(cands) > 1:

@@ -173,9 +173,14 @@ def first_occurrence(X: np.ndarray) -> np.ndarray:
 
     Survival ranks clones after every distinct chromosome so that they never crowd the others out.
     """
-    _, first = np.unique(X, axis=0, return_index=True)
+    X = np.ascontiguousarray(X)
+    seen: set[bytes] = set()
     is_first = np.zeros(len(X), dtype=bool)
-    is_first[first] = True
+    for i, row in enumerate(X):
+        key = row.tobytes()  # exact bit patterns, as np.unique(X, axis=0) compares them
+        if key not in seen:
+            seen.add(key)
+            is_first[i] = True
     return is_first
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from ..errors import UsageError
 from .ga import (
@@ -80,14 +81,98 @@ def crowding_distance(F) -> np.ndarray:
     return out.sum(axis=1) / m
 
 
-def rank_and_crowding(F) -> tuple[np.ndarray, np.ndarray]:
-    """Ranks (n,) and crowding distances (n,) computed front by front. F: (n, m)."""
+def rank_and_crowding_reference(F) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`rank_and_crowding` from the numpy pieces, front by front (the reference in tests)."""
     F = _clean(F)
     ranks = fast_non_dominated_sort(F)
     crowd = np.empty(len(F))
     for r in range(ranks.max() + 1 if len(F) else 0):
         idx = np.flatnonzero(ranks == r)
         crowd[idx] = crowding_distance(F[idx])
+    return ranks, crowd
+
+
+@njit(cache=True)
+def _rank_crowd_numba(F, ranks, crowd):  # pragma: no cover
+    """Fast non-dominated sort and per-front crowding of F (n, m) (NaN already +inf) into ranks (n,)
+    and crowd (n,), the same arithmetic as :func:`fast_non_dominated_sort` and :func:`crowding_distance`."""
+    n, m = F.shape
+    dom = np.zeros((n, n), dtype=np.bool_)
+    count = np.zeros(n, dtype=np.int64)
+    for i in range(n):
+        for j in range(n):
+            le = True
+            lt = False
+            for k in range(m):
+                if F[i, k] > F[j, k]:
+                    le = False
+                    break
+                if F[i, k] < F[j, k]:
+                    lt = True
+            if le and lt:
+                dom[i, j] = True
+                count[j] += 1
+    front = np.empty(n, dtype=np.int64)
+    nxt = np.empty(n, dtype=np.int64)
+    n_front = 0
+    for i in range(n):
+        ranks[i] = -1
+        if count[i] == 0:
+            front[n_front] = i
+            n_front += 1
+    r = 0
+    vals = np.empty(n)
+    while n_front > 0:
+        for q in range(n_front):
+            ranks[front[q]] = r
+        # crowding of this front (its members in ascending index order, as np.flatnonzero gives them)
+        members = np.sort(front[:n_front])
+        if n_front <= 2:
+            for q in range(n_front):
+                crowd[members[q]] = np.inf
+        else:
+            for q in range(n_front):
+                crowd[members[q]] = 0.0
+            for k in range(m):
+                for q in range(n_front):
+                    vals[q] = F[members[q], k]
+                order = np.argsort(vals[:n_front], kind="mergesort")
+                lo = vals[order[0]]
+                span = vals[order[n_front - 1]] - lo
+                for q in range(n_front):
+                    if not span > 0:
+                        g = 0.0
+                    elif q == 0 or q == n_front - 1:
+                        g = np.inf / span
+                    else:
+                        g = (vals[order[q + 1]] - vals[order[q - 1]]) / span
+                    if np.isnan(g):
+                        g = 0.0
+                    crowd[members[order[q]]] += g
+            for q in range(n_front):
+                crowd[members[q]] /= m
+        n_next = 0
+        for q in range(n_front):
+            i = front[q]
+            for j in range(n):
+                if dom[i, j]:
+                    count[j] -= 1
+                    if count[j] == 0:
+                        nxt[n_next] = j
+                        n_next += 1
+        for q in range(n_next):
+            front[q] = nxt[q]
+        n_front = n_next
+        r += 1
+
+
+def rank_and_crowding(F) -> tuple[np.ndarray, np.ndarray]:
+    """Ranks (n,) and crowding distances (n,) computed front by front. F: (n, m)."""
+    F = np.ascontiguousarray(_clean(F))
+    ranks = np.empty(len(F), dtype=np.int64)
+    crowd = np.empty(len(F))
+    if len(F):
+        _rank_crowd_numba(F, ranks, crowd)
     return ranks, crowd
 
 

@@ -21,10 +21,11 @@ class TrackSettings:
     search box around the previous solution (same units; the 7th entries are for the depth gene tz,
     used when the prior has one); lost_error: a mean objective above it means
     the track is lost; generic_budget: warps of the re-initialising generic fit (None: its default);
-    generic_init: how that generic fit starts (see ``fit_frame``'s ``init``)."""
+    generic_init: how that generic fit starts (see ``fit_frame``'s ``init``); pixel_step: the tracked
+    search samples every pixel_step-th reference pixel (``fit_frame``'s ``pixel_step``)."""
 
-    budget_warps: int = 800
-    pop_size: int = 40
+    budget_warps: int = 400
+    pop_size: int = 20
     seed_c: float = 0.3
     seed_pose: tuple[float, ...] = (0.04, 0.06, 0.04, 0.006, 0.006, 0.03, 0.006)
     box_c: float = 1.5
@@ -32,6 +33,7 @@ class TrackSettings:
     lost_error: float = 0.75
     generic_budget: int | None = None
     generic_init: str = "coarse"
+    pixel_step: int = 2
 
 
 def track_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], prior: FitResult | None, *,
@@ -54,7 +56,8 @@ def track_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], 
     box = generic.around(prior.x, half)
     sigma = np.concatenate([settings.seed_c * c_std, settings.seed_pose[:n_pose]])
     res = fit_frame(model, images, cameras, rng=rng, mode=mode, budget_warps=settings.budget_warps,
-                    pop_size=settings.pop_size, box=box, prior=prior, seed_sigma=sigma, tables=tables)
+                    pop_size=settings.pop_size, box=box, prior=prior, seed_sigma=sigma, tables=tables,
+                    pixel_step=settings.pixel_step)
     if res.error <= settings.lost_error:
         return res
     again = fit_frame(model, images, cameras, rng=rng, mode=mode, budget_warps=settings.generic_budget,
