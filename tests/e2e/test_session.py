@@ -103,6 +103,25 @@ def test_two_players_and_a_late_renderer(router_endpoint, avatar):
             bob.close()
 
 
+def test_frames_without_a_profile_are_counted_and_explained(router_endpoint, avatar):
+    ranges = bench_profile("erin", avatar.vertex_map.n_params, np.random.default_rng(5)).ranges
+    with ZenohBus.open(zenoh_config(connect=[router_endpoint])) as erin:  # serves no profile
+        cm, service = _renderer(router_endpoint, avatar)
+        try:
+            for seq in range(20):
+                frame = Frame(seq=seq, capture_time=time.time(), pose=[0, 0, 0, 0, 0, 1],
+                              appearance=np.zeros(ranges.n_appearance), fit_error=0.1)
+                erin.put(frame_key("s", "erin"), encode_frame(frame, ranges))
+                service.step()
+                time.sleep(0.05)
+            assert wait_for(lambda: (service.step(), service.counts["no_profile"] > 0)[1], timeout=10)
+            assert service.counts["drawn"] == 0
+            assert "no profile answered" in service.stats()["players"]["erin"]["problem"]
+        finally:
+            service.close()
+            cm.__exit__(None, None, None)
+
+
 def test_mismatched_atm_and_garbage_are_survived(router_endpoint, avatar):
     n = avatar.vertex_map.n_params
     wrong = bench_profile("carol", n + 3, np.random.default_rng(3))  # ATM rows != avatar params
