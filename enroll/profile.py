@@ -83,18 +83,24 @@ def appearance_ranges(CG: np.ndarray, sigmas: float = RANGE_SIGMAS, bits: int = 
 
 def make_ranges(CG: np.ndarray, sigmas: float = RANGE_SIGMAS) -> Ranges:
     """Frame quantisation for a gamer: 16-bit pose over POSE_LO..POSE_HI; appearance from CG (k, m)
-    at 16 bits when the whole Frame still fits the 64-byte budget, else 8 bits.
+    at 8 bits, upgraded to 16 bits parameter by parameter (widest range first) while the whole
+    Frame still fits the 64-byte budget.
 
-    8 bits over ±4σ leave a worst-case error of σ/64, which measured up to a third of the tracking
-    noise; 16 bits make it negligible wherever the budget allows (up to ~14 parameters)."""
+    8 bits over ±4σ leave a worst-case error of σ/64, measured at up to 0.4 of the tracking noise;
+    16 bits make it negligible wherever the budget allows."""
     from protocol.codec import frame_size_bound
     from protocol.limits import FRAME_BUDGET_BYTES
 
     pose = QuantRange.build(POSE_LO, POSE_HI, 16)
-    wide = Ranges(pose, appearance_ranges(CG, sigmas, bits=16))
-    if frame_size_bound(wide) <= FRAME_BUDGET_BYTES:
-        return wide
-    return Ranges(pose, appearance_ranges(CG, sigmas))
+    narrow = appearance_ranges(CG, sigmas)
+    bits = np.full(narrow.size, 8)
+    for i in np.argsort(-(narrow.hi - narrow.lo), kind="stable"):
+        trial = bits.copy()
+        trial[i] = 16
+        if frame_size_bound(Ranges(pose, QuantRange.build(narrow.lo, narrow.hi, trial))) > FRAME_BUDGET_BYTES:
+            break
+        bits = trial
+    return Ranges(pose, QuantRange.build(narrow.lo, narrow.hi, bits))
 
 
 @dataclass(frozen=True, eq=False)
