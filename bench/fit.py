@@ -21,6 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from bench import emit
 from facecast import metrics
 from facecast.errors import FacecastError, UsageError
 
@@ -332,10 +333,7 @@ def fit(parser: argparse.ArgumentParser):
     def run(args: argparse.Namespace) -> int:
         o = FitBenchOptions(**{k: getattr(args, k) for k in FitBenchOptions.__dataclass_fields__})
         result = main(o)
-        text = json.dumps(result, indent=2)
-        print(text)
-        if o.json_path:
-            Path(o.json_path).write_text(text + "\n")
+        emit(result, o.json_path)
         return 0
 
     return run

@@ -8,7 +8,6 @@ a RejectCounter, as a subscriber counts them, and tracemalloc measures the peak 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import struct
@@ -24,6 +23,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
+from bench import emit
 from protocol import Frame, Profile, ProtocolError, Ranges, RejectCounter, decode_frame, decode_profile
 from protocol.codec import encode_frame, encode_profile
 from protocol.limits import FRAME_MAX_BYTES, MAX_APPEARANCE, PROFILE_MAX_BYTES, WIRE_VERSION
@@ -377,11 +377,7 @@ def fuzz(parser: argparse.ArgumentParser):
         logging.getLogger("bench.fuzz").setLevel(logging.ERROR)  # rejections are the point here
         result = run_fuzz(np.random.default_rng(args.seed), args.payloads,
                           trace_memory=not args.no_trace)
-        text = json.dumps(result, indent=2)
-        print(text)
-        if args.json is not None:
-            args.json.parent.mkdir(parents=True, exist_ok=True)
-            args.json.write_text(text + "\n", encoding="utf-8")
+        emit(result, args.json)
         return 1 if result["escaped"] or result["invalid_accepted"] else 0
 
     return run

@@ -11,7 +11,6 @@ interpolated, extrapolated, stale = fading), and how the renderer classified wha
 
 from __future__ import annotations
 
-import json
 import multiprocessing as mp
 import threading
 import time
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench import emit
 from facecast.errors import UsageError
 
 from .stream import N_APPEARANCE, bench_profile, start_router_thread, studio_avatar
@@ -287,10 +287,7 @@ def impair(parser):
         results = run_impair(tuple(by_name[n] for n in names), args.seconds, args.rate,
                              args.render_fps, size, args.seed, args.delay)
         results["n_appearance"] = N_APPEARANCE
-        text = json.dumps(results, indent=2)
-        print(text)
-        if args.json is not None:
-            args.json.write_text(text)
+        emit(results, args.json)
         return 0
 
     return run

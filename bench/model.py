@@ -11,13 +11,13 @@ and in eye distances, texture in z-score units, for training and held-out sample
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from bench import emit
 from facecast.aam.data import TrainingSample, load_studio_dir
 from facecast.aam.model import AAM, build_from_samples
 from facecast.aam.reference import photometric_normalise, to_gray, warp_image
@@ -156,11 +156,7 @@ def model(parser: argparse.ArgumentParser):
 
     def run(args) -> int:
         result = run_bench(args.data, args.n_learning, args.seed, args.variance, args.source, args.work)
-        text = json.dumps(result, indent=2)
-        print(text)
-        if args.json is not None:
-            args.json.parent.mkdir(parents=True, exist_ok=True)
-            args.json.write_text(text + "\n", encoding="utf-8")
+        emit(result, args.json)
         return 0
 
     return run

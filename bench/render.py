@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 from pathlib import Path
 
 import numpy as np
+
+from bench import emit
 
 
 def _fps(draw, n_frames: int, n_runs: int) -> tuple[float, list[float]]:
@@ -79,11 +80,7 @@ def render(parser: argparse.ArgumentParser):
         if args.frames < 1 or args.runs < 1:
             raise UsageError("--frames and --runs must be at least 1")
         result = run_bench(args.frames, args.runs, args.seed)
-        text = json.dumps(result, indent=2)
-        print(text)
-        if args.json is not None:
-            args.json.parent.mkdir(parents=True, exist_ok=True)
-            args.json.write_text(text + "\n", encoding="utf-8")
+        emit(result, args.json)
         return 0
 
     return run

@@ -9,13 +9,13 @@ landmarks ("truth"), and for the first ``--fit-frames`` frames also from the per
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from bench import emit
 from facecast.errors import UsageError
 
 DEFAULT_VARIANT = ("hull", "truth", "pcr")
@@ -325,11 +325,7 @@ def retarget(parser):
                             cache=args.cache, strip=strip, quiet=args.quiet)
         result = main(cfg)
         result["strip"] = str(strip)
-        text = json.dumps(result, indent=1)
-        print(text)
-        if args.json:
-            args.json.parent.mkdir(parents=True, exist_ok=True)
-            args.json.write_text(text + "\n")
+        emit(result, args.json, indent=1)
         return 0
 
     return run

@@ -7,12 +7,12 @@ drawn, as JSON.
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 
+from bench import emit
 from facecast.errors import UsageError
 
 from .stream import renderer_service, start_world, stop_world
@@ -91,10 +91,7 @@ def soak(parser):
         if args.minutes <= 0 or not 1 <= args.players <= 64 or args.rate <= 0:
             raise UsageError("--minutes and --rate must be positive, --players 1..64")
         result = run_soak(args.minutes, args.players, args.rate, size, args.seed)
-        text = json.dumps(result, indent=2)
-        print(text)
-        if args.json is not None:
-            args.json.write_text(text)
+        emit(result, args.json)
         return 0
 
     return run

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench import emit
 from facecast.errors import UsageError
 
 N_APPEARANCE = 24
@@ -240,10 +241,7 @@ def stream(parser):
         for k in counts:
             results["by_players"][str(k)] = run_one(k, args.seconds, args.rate, size, args.seed)
             print(f"{k} player(s): {json.dumps(results['by_players'][str(k)])}", flush=True)
-        text = json.dumps(results, indent=2)
-        print(text)
-        if args.json is not None:
-            args.json.write_text(text)
+        emit(results, args.json)
         return 0
 
     return run
