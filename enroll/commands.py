@@ -80,7 +80,8 @@ def avatar(parser):
     return run
 
 
-def _write_key_picture(am, i: int, path: Path) -> None:
+def _write_key_picture(am, i: int, path: Path) -> np.ndarray:
+    """Draw key expression ``i`` on the avatar, write it to ``path`` and return it (RGB)."""
     import cv2
 
     from facecast.gl.render import render
@@ -91,6 +92,7 @@ def _write_key_picture(am, i: int, path: Path) -> None:
     lm_cam = frontal_camera(mesh.vertices[np.argsort(mesh.vertices[:, 2])[-400:]], 256, fill=0.5)
     img = render(mesh, lm_cam, STUDIO_LIGHT, background=(40, 40, 40)).rgb
     cv2.imwrite(str(path), np.ascontiguousarray(img[..., ::-1]))
+    return img
 
 
 def gamer(parser):
@@ -114,9 +116,22 @@ def gamer(parser):
                         help="ATM fit (default pcr)")
     parser.add_argument("--budget", type=int, default=None, help="generic MOAAM budget in warps per frame")
     parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic gamer and the fits")
+    parser.add_argument("--http", default=None, metavar="HOST:PORT",
+                        help="also show each key expression to imitate on a live page here")
     _common(parser)
 
     def run(args) -> int:
+        if args.http is None:
+            return _run_gamer(args, None)
+        from services.renderer.http_view import Viewer
+        from services.renderer.main import _host_port
+
+        host, port = _host_port(args.http)
+        with Viewer(host, port, title=f"facecast enrolment: {args.player}") as viewer:
+            print(f"key expressions shown on {viewer.url}", flush=True)
+            return _run_gamer(args, viewer)
+
+    def _run_gamer(args, viewer) -> int:
         from facecast.studio.avatars import AVATAR_NAMES
 
         from .enrolment import (
@@ -149,7 +164,9 @@ def gamer(parser):
 
         def show(i: int) -> None:
             pic = work / f"key_{i:02d}.png"
-            _write_key_picture(avatars[0], i, pic)
+            img = _write_key_picture(avatars[0], i, pic)
+            if viewer is not None:
+                viewer.update("imitate", img)
             print(f"key expression {i + 1}/{len(weights)}: {describe_weights(weights[i])}  (picture: {pic})")
 
         if args.synthetic:

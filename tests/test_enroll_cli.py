@@ -16,7 +16,7 @@ from facecast.cli import main
 def dirs(tmp_path, monkeypatch):
     # Studio heads take seconds each; the synthetic gamer's head doubles as the H-database actor here.
     monkeypatch.setattr(database, "actor_head", lambda seed=0: synthetic_gamer(0)[0])
-    return {name: tmp_path / name for name in ("cache", "avatars", "profiles", "objs", "work")}
+    return {name: tmp_path / name for name in ("cache", "avatars", "profiles", "objs", "work", "work2")}
 
 
 def test_enroll_avatar_gamer_show(dirs, capsys):
@@ -42,6 +42,42 @@ def test_enroll_avatar_gamer_show(dirs, capsys):
     assert main(["enroll", "show", "--player", "p1", "--profiles", str(dirs["profiles"])]) == 0
     shown = capsys.readouterr().out
     assert "player 'p1'" in shown and "avatar 'cartoon'" in shown and "pcr" in shown
+
+
+def test_enroll_gamer_shows_the_key_expressions_on_a_live_page(dirs, capsys):
+    import json
+    import socket
+    import threading
+    import time
+    import urllib.request
+
+    small = ["--k", "6", "--hdb-frames", "40", "--cache", str(dirs["cache"]), "--avatars-dir",
+             str(dirs["avatars"]), "--quiet"]
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    seen, done = [], threading.Event()
+
+    def poll():
+        while not done.is_set():
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/status.json", timeout=1) as r:
+                    seen.append(json.loads(r.read())["players"].get("imitate", {}).get("updates", 0))
+            except OSError:
+                pass
+            time.sleep(0.05)
+
+    thread = threading.Thread(target=poll, daemon=True)
+    thread.start()
+    try:
+        assert main(["enroll", "gamer", "--player", "p2", "--synthetic", "--avatars", "cartoon", "--budget",
+                     "0", "--profiles", str(dirs["profiles"]), "--work", str(dirs["work2"]),
+                     "--http", f"127.0.0.1:{port}"] + small) == 0
+    finally:
+        done.set()
+        thread.join()
+    assert f"key expressions shown on http://127.0.0.1:{port}/" in capsys.readouterr().out
+    assert seen and max(seen) >= 1  # the page showed the key expression to imitate
 
 
 def test_enroll_errors_are_one_line(dirs, capsys):
