@@ -1,10 +1,11 @@
 """Model files: round trips and every kind of bad file."""
 
 import json
-import zipfile
 
 import numpy as np
 import pytest
+from npz_parts import manifest_of, npy, rewrite
+from npz_parts import members as members_of
 
 from facecast.aam.io import (
     MANIFEST,
@@ -65,30 +66,6 @@ def test_generic_arrays_round_trip(tmp_path):
         save_arrays(tmp_path / "q.npz", {"o": np.array([None], dtype=object)}, {}, kind="profile")
 
 
-def _members(path):
-    with zipfile.ZipFile(path) as zf:
-        return {i.filename: zf.read(i.filename) for i in zf.infolist()}
-
-
-def _rewrite(path, members):
-    path.unlink()
-    with zipfile.ZipFile(path, "w") as zf:
-        for name, data in members.items():
-            zf.writestr(name, data)
-
-
-def _manifest(path):
-    with np.load(path) as npz:
-        return json.loads(npz[MANIFEST].tobytes().decode())
-
-
-def _npy_bytes(arr, allow_pickle=False):
-    import io
-    buf = io.BytesIO()
-    np.lib.format.write_array(buf, arr, allow_pickle=allow_pickle)
-    return buf.getvalue()
-
-
 def test_missing_file(tmp_path):
     with pytest.raises(ModelFileError, match="not found"):
         load_model(tmp_path / "nothing.npz")
@@ -108,12 +85,12 @@ def test_garbage_file(saved):
 
 
 def test_tampered_array_fails_its_checksum(saved):
-    members = _members(saved)
+    members = members_of(saved)
     with np.load(saved) as npz:
         ws = npz["Ws"].copy()
     ws[0] *= 1.01
-    members["Ws.npy"] = _npy_bytes(ws)
-    _rewrite(saved, members)
+    members["Ws.npy"] = npy(ws)
+    rewrite(saved, members)
     with pytest.raises(ModelFileError, match="checksum"):
         load_model(saved)
 
@@ -127,20 +104,20 @@ def test_flipped_byte_is_caught(saved):
 
 
 def test_pickled_array_is_refused(saved):
-    members = _members(saved)
-    members["Ws.npy"] = _npy_bytes(np.array([{"evil": 1}], dtype=object), allow_pickle=True)
-    _rewrite(saved, members)
+    members = members_of(saved)
+    members["Ws.npy"] = npy(np.array([{"evil": 1}], dtype=object), allow_pickle=True)
+    rewrite(saved, members)
     with pytest.raises(ModelFileError, match="refused|dtype|object|pickle"):
         load_model(saved)
 
 
 def test_oversized_header_is_refused(saved):
-    members = _members(saved)
+    members = members_of(saved)
     header = "{'descr': '<f8', 'fortran_order': False, 'shape': (3,), " + " " * 20000 + "}"
     header = header + " " * (-(len(header) + 13) % 64) + "\n"
     blob = b"\x93NUMPY\x02\x00" + len(header).to_bytes(4, "little") + header.encode("latin1")
     members["Ws.npy"] = blob + np.zeros(3).tobytes()
-    _rewrite(saved, members)
+    rewrite(saved, members)
     with pytest.raises(ModelFileError, match="refused|header"):
         load_model(saved)
 
@@ -152,11 +129,11 @@ def test_oversized_header_is_refused(saved):
     ("format", "something-else", "unknown format"),
 ])
 def test_other_version_or_kind_is_refused(saved, field, value, words):
-    members = _members(saved)
-    manifest = _manifest(saved)
+    members = members_of(saved)
+    manifest = manifest_of(saved)
     manifest[field] = value
-    members[MANIFEST + ".npy"] = _npy_bytes(np.frombuffer(json.dumps(manifest).encode(), np.uint8))
-    _rewrite(saved, members)
+    members[MANIFEST + ".npy"] = npy(np.frombuffer(json.dumps(manifest).encode(), np.uint8))
+    rewrite(saved, members)
     with pytest.raises(ModelFileError, match=words):
         load_model(saved)
 
@@ -179,14 +156,14 @@ def test_wrong_schema_is_refused(model, tmp_path):
 
 
 def test_extra_or_missing_member_is_refused(saved):
-    members = _members(saved)
-    members["extra.npy"] = _npy_bytes(np.zeros(2))
-    _rewrite(saved, members)
+    members = members_of(saved)
+    members["extra.npy"] = npy(np.zeros(2))
+    rewrite(saved, members)
     with pytest.raises(ModelFileError, match="does not match"):
         load_model(saved)
     members.pop("extra.npy")
     members.pop(MANIFEST + ".npy")
-    _rewrite(saved, members)
+    rewrite(saved, members)
     with pytest.raises(ModelFileError, match="no manifest"):
         load_model(saved)
 

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from npz_parts import manifest_of, members, npy, rewrite
 
 from facecast.aam import io as aam_io
 from facecast.aam.io import MANIFEST, MAX_HEADER_SIZE, load_arrays, load_model, save_arrays, save_model
@@ -47,32 +48,9 @@ def check_generation(arrays, meta, n=64):
     return g
 
 
-def members(path):
-    with zipfile.ZipFile(path) as zf:
-        return {i.filename: zf.read(i.filename) for i in zf.infolist()}
-
-
-def rewrite(path, parts):
-    path.unlink()
-    with zipfile.ZipFile(path, "w") as zf:
-        for name, data in parts.items():
-            zf.writestr(name, data)
-
-
-def npy(arr, allow_pickle=False):
-    buf = io.BytesIO()
-    np.lib.format.write_array(buf, arr, allow_pickle=allow_pickle)
-    return buf.getvalue()
-
-
 def npy_with_header(header: str, data: bytes) -> bytes:
     header = header + " " * (-(len(header) + 13) % 64) + "\n"
     return b"\x93NUMPY\x02\x00" + len(header).to_bytes(4, "little") + header.encode("latin1") + data
-
-
-def manifest_of(path):
-    with np.load(path) as npz:
-        return json.loads(npz[MANIFEST].tobytes().decode())
 
 
 def with_manifest(path, manifest):
