@@ -4,34 +4,57 @@ A generic model is trained (or loaded from the cache in ``--work``) on a studio 
 ``multiview`` set MOAAM fits the left + right cameras and its result is projected into the centre
 camera, SOAAM fits the centre camera alone; both are scored against the centre camera's ground truth
 (same frames, warps counted the same way). ``moaam_tracking`` tracks a ``gamer`` sequence with a
-person-specific model built from the gamer's calm, frontal script frames. Prints and writes JSON; writes
-a CED plot and a strip of fitted frames (centre camera; red: truth, green: MOAAM projected, orange: SOAAM) and
-``kernel``: microseconds per warp of each objective kernel; the headline speeds ``kernel_us_per_warp``,
-``tracking_ms_median`` and ``generic_ms_median``. Timings are reported, never asserted.
+person-specific model built from the gamer's calm, frontal script frames.
+
+``--rig-angle``, ``--seed``, ``--noise`` and ``--background`` take comma lists: every combination is a
+cell of a matrix, fitted and cached on its own in ``--work`` (an interrupted matrix resumes where it
+stopped; a change to the fitting code or settings fits the cells afresh). The JSON has the first cell's
+figures under the single-cell keys (``moaam``, ``soaam``, ``kernel``, ``moaam_tracking``, the headline
+speeds ``kernel_us_per_warp``, ``tracking_ms_median`` and ``generic_ms_median``), ``matrix`` (per cell:
+settings, moaam, soaam, failures, goals) and ``worst`` (the cell with the lowest MOAAM
+``gte_mean_le_0.1``). ``failures`` logs every frame MOAAM got wrong (GTE_mean > 0.1): its true and fitted
+pose, region, the likely cause and the stage it came from. Writes a CED plot, a strip of fitted frames
+(centre camera; red: truth, green: MOAAM projected, orange: SOAAM) and per cell a strip of its worst MOAAM
+frames. Timings are reported, never asserted.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
+from itertools import product
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from bench import emit
-from facecast import metrics
+from facecast import atomic, metrics
 from facecast.draw import draw_landmarks
 from facecast.errors import FacecastError, UsageError
+
+OPERATORS = ("default", "paper", "sbx")
+# A frame counts as a failure above this GTE_mean; the goals of a cell (every cell of the matrix).
+FAIL_GTE = 0.1
+GOALS = {"gte_mean_le_0.1": 0.95, "gte_max_le_0.2": 0.90}
+OUTER_BINS = ("-90..-60", "-60..-30", "+30..+60", "+60..+90")
+WORST_TILES = 6
 
 
 @dataclass(frozen=True)
 class FitBenchOptions:
+    """One cell of the benchmark (and, for a matrix, its other settings). operators: the fit's reproduction
+    operators ("default": FitSettings' own, "paper": two-point crossover and Gaussian mutation, "sbx":
+    simulated binary crossover and polynomial mutation); check: the fit rejects mirror-flipped and
+    over-turned solutions (FitSettings.reject_flips); tracking: also run the tracking and kernel timings;
+    fresh: refit cached cells."""
+
     json_path: str | None = None
     seed: int = 0
-    identities: int = 2
+    identities: int = 3
     frames: int = 19
     learning_identities: int = 8
     expressions: int = 4
@@ -49,6 +72,29 @@ class FitBenchOptions:
     track_pixel_step: int | None = None
     work: str = ".cache/bench-fit"
     out: str | None = None
+    operators: str = "default"
+    check: bool = False
+    tracking: bool = True
+    fresh: bool = False
+
+
+@dataclass(frozen=True)
+class FitMatrix:
+    """The matrix's axes: every combination of seed, rig angle (degrees), noise sigma and background."""
+
+    seeds: tuple[int, ...] = (0,)
+    rig_angles: tuple[float, ...] = (25.0,)
+    noises: tuple[float, ...] = (0.0,)
+    backgrounds: tuple[str, ...] = ("random",)
+
+    @classmethod
+    def single(cls, o: FitBenchOptions) -> FitMatrix:
+        return cls(seeds=(o.seed,), rig_angles=(o.rig_angle,), noises=(o.noise,), backgrounds=(o.background,))
+
+    def cells(self, base: FitBenchOptions) -> list[FitBenchOptions]:
+        """The cells' options in a fixed order: seed, then rig angle, noise and background."""
+        return [replace(base, seed=int(s), rig_angle=float(a), noise=float(n), background=str(b))
+                for s, a, n, b in product(self.seeds, self.rig_angles, self.noises, self.backgrounds)]
 
 
 def gray_image(rgb: np.ndarray, noise: float, rng: np.random.Generator) -> np.ndarray:
@@ -135,43 +181,149 @@ def _draw(img_gray: np.ndarray, sets: list[tuple[np.ndarray, tuple[int, int, int
     return canvas
 
 
-def run_fit(o: FitBenchOptions) -> dict:
-    """Run the benchmark; returns the JSON-ready result (and writes the files)."""
-    from facecast.aam.data import TrainingSample
-    from facecast.aam.model import build_from_samples
-    from facecast.fit.fitter import FitSettings, fit_frame, project_result
-    from facecast.fit.objective import KernelTables
-    from facecast.fit.tracker import track_frame
+def fit_settings(o: FitBenchOptions):
+    """The MOAAM and SOAAM FitSettings of a cell (same operators, SOAAM on half the budget by default)."""
+    from facecast.fit.fitter import PAPER_OPS, SBX_OPS, FitSettings
+
+    if o.operators not in OPERATORS:
+        raise UsageError(f"--operators must be one of {OPERATORS}, got {o.operators!r}")
+    over = {"paper": {"ops": PAPER_OPS}, "sbx": {"ops": SBX_OPS}}.get(o.operators, {})
+    over["reject_flips"] = o.check
+    moaam = FitSettings(mode="moaam", budget_warps=o.budget, depth=o.depth, init=o.init, detrend=o.detrend,
+                        **over)
+    soaam = FitSettings(mode="soaam", budget_warps=o.soaam_budget or o.budget // 2, init=o.init,
+                        detrend=o.detrend, **over)
+    return moaam, soaam
+
+
+def cell_settings(o: FitBenchOptions) -> dict:
+    """What identifies a cell's figures (and its cache entry)."""
+    keys = ("seed", "rig_angle", "noise", "background", "identities", "frames", "learning_identities",
+            "expressions", "budget", "soaam_budget", "depth", "init", "detrend", "operators", "check")
+    return {k: getattr(o, k) for k in keys}
+
+
+def _fit_code_digest() -> str:
+    """A digest of the fitting code (facecast/fit and facecast/aam sources): a cached cell is only reused
+    by the code that fitted it."""
+    import facecast.aam
+    import facecast.fit
+
+    h = hashlib.sha1()
+    for pkg in (facecast.fit, facecast.aam):
+        for path in sorted(Path(pkg.__file__).parent.glob("*.py")):
+            h.update(path.name.encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+def _cell_key(o: FitBenchOptions) -> str:
+    moaam, soaam = fit_settings(o)
+    text = json.dumps(cell_settings(o), sort_keys=True) + repr(moaam) + repr(soaam) + _fit_code_digest()
+    return hashlib.sha1(text.encode()).hexdigest()[:16]
+
+
+def _pose_error(res_p: np.ndarray, sample) -> dict:
+    """The fitted pose next to the truth, degrees: pitch, yaw, roll (rig frame)."""
+    fit = np.degrees(np.asarray(res_p[:3], dtype=np.float64))
+    true = np.degrees([sample.pitch, sample.yaw, sample.roll])
+    return {"pitch_true": float(true[0]), "yaw_true": float(true[1]), "roll_true": float(true[2]),
+            "pitch_fit": float(fit[0]), "yaw_fit": float(fit[1]), "roll_fit": float(fit[2])}
+
+
+def failure_cause(yaw_true: float, yaw_fit: float, pitch_err: float, roll_err: float) -> str:
+    """Why a frame failed, from its pose (degrees): "mirror" (turned to the other side), "over-turned",
+    "under-turned", "pitch-roll", else "position-scale" (the angles are right, the face is misplaced)."""
+    if abs(yaw_true) >= 15.0 and abs(yaw_fit) >= 10.0 and np.sign(yaw_fit) != np.sign(yaw_true):
+        return "mirror"
+    if abs(yaw_fit) > abs(yaw_true) + 15.0:
+        return "over-turned"
+    if abs(yaw_fit) < abs(yaw_true) - 15.0:
+        return "under-turned"
+    if max(abs(pitch_err), abs(roll_err)) > 12.0:
+        return "pitch-roll"
+    return "position-scale"
+
+
+def _failure(i: int, o: FitBenchOptions, sample, res, gm: float, gx: float, theta_th_deg: float) -> dict:
+    """One failed MOAAM frame: pose, region, cause and stage ("start": the start's yaw was already more
+    than 15 degrees off; "switch": the switch went single-objective on the camera the face turns away from;
+    else "search")."""
+    pose = _pose_error(res.P, sample)
+    cause = failure_cause(pose["yaw_true"], pose["yaw_fit"], pose["pitch_fit"] - pose["pitch_true"],
+                          pose["roll_fit"] - pose["roll_true"])
+    start_yaw = float(np.degrees(res.start_pose[1])) if res.start_pose is not None else float("nan")
+    yt = pose["yaw_true"]
+    if np.isfinite(start_yaw) and abs(start_yaw - yt) > 15.0:
+        stage = "start"
+    elif (res.region == "R2" and yt > theta_th_deg) or (res.region == "R3" and yt < -theta_th_deg):
+        stage = "switch"
+    else:
+        stage = "search"
+    return {"frame": i, "identity": i // max(o.frames, 1), "gte_mean": gm, "gte_max": gx, **pose,
+            "yaw_start": start_yaw, "region": res.region, "rejected": int(res.rejected), "cause": cause,
+            "stage": stage}
+
+
+def failure_summary(failures: list[dict]) -> dict:
+    """Counts of the failure log by cause and by stage."""
+    out: dict = {"n": len(failures), "by_cause": {}, "by_stage": {}}
+    for f in failures:
+        out["by_cause"][f["cause"]] = out["by_cause"].get(f["cause"], 0) + 1
+        out["by_stage"][f["stage"]] = out["by_stage"].get(f["stage"], 0) + 1
+    return out
+
+
+def cell_goals(moaam: dict, soaam: dict) -> dict:
+    """The issue's goals for one cell: MOAAM >= 95 % frames GTE_mean <= 0.1, >= 90 % GTE_max <= 0.2, and
+    MOAAM >= SOAAM in each outer 30-degree yaw bin present."""
+    goals = {k: bool(moaam[k] >= v) for k, v in GOALS.items()}
+    goals["moaam_ge_soaam_outer_bins"] = bool(all(moaam["by_yaw"].get(b, 1.0) >= soaam["by_yaw"].get(b, 0.0)
+                                                  for b in OUTER_BINS))
+    goals["all"] = all(goals.values())
+    return goals
+
+
+def fit_cell(o: FitBenchOptions, model, tables, work: Path, out: Path, rng: np.random.Generator) -> dict:
+    """Fit one cell (MOAAM and SOAAM on every frame of its multiview set), or read it from the cache.
+
+    Returns {settings, moaam, soaam, failures, failure_summary, goals, rows, files, cached}; rows: per
+    method the per-frame (gte_mean, gte_max, nme, ms, warps, yaw, region) lists (for the CED plot).
+    """
+    from facecast.fit.fitter import fit_frame, project_result
+    from facecast.fit.switch import threshold_angle
     from facecast.studio.datasets import DatasetOptions, read_dataset
 
-    if o.budget < 200:
-        raise UsageError(f"--budget must be at least 200 warps, got {o.budget}")
-    work = Path(o.work)
-    work.mkdir(parents=True, exist_ok=True)
-    out = Path(o.out) if o.out else (Path(o.json_path).parent if o.json_path else Path("."))
-    out.mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng(o.seed)
-    t0 = time.perf_counter()
-    model, cached = generic_model(work, o)
-    tables = KernelTables.from_model(model)
-    train_s = time.perf_counter() - t0
-
+    cache = work / "cells" / f"{_cell_key(o)}.json"
+    strip_path = out / (f"fit_worst_s{o.seed}_a{o.rig_angle:g}_n{o.noise:g}_{o.background}.png")
+    if cache.exists() and not o.fresh:
+        try:
+            cell = json.loads(cache.read_text())
+            worst_png = cache.with_suffix(".png")
+            if worst_png.exists():
+                strip_path.write_bytes(worst_png.read_bytes())
+            cell["files"] = {"worst_strip": str(strip_path)}
+            cell["cached"] = True
+            return cell
+        except (OSError, ValueError):
+            pass
     mopt = DatasetOptions("multiview", seed=o.seed, identities=o.identities, frames=o.frames,
                           angle_deg=o.rig_angle, background=o.background)
     mv = cached_dataset(work / f"multiview_s{o.seed}_i{o.identities}_f{o.frames}_a{o.rig_angle:g}_"
-                        f"{o.background}",
-                  mopt)
+                        f"{o.background}", mopt)
     frames = frames_by_index(read_dataset(mv))
-    soaam_budget = o.soaam_budget or o.budget // 2
-    moaam_fit = FitSettings(mode="moaam", budget_warps=o.budget, depth=o.depth, init=o.init,
-                            detrend=o.detrend)
-    soaam_fit = FitSettings(mode="soaam", budget_warps=soaam_budget, init=o.init, detrend=o.detrend)
-    rows = {"moaam": [], "soaam": []}
-    strip = []
-    pick = set(np.linspace(0, len(frames) - 1, min(8, len(frames))).round().astype(int).tolist())
-    for i, views in enumerate(frames):
+    moaam_fit, soaam_fit = fit_settings(o)
+    rows: dict = {"moaam": [], "soaam": []}
+    failures, tiles = [], []
+    theta = None
+    from tqdm import tqdm
+
+    label = f"cell s{o.seed} a{o.rig_angle:g} n{o.noise:g} {o.background}"
+    for i, views in enumerate(tqdm(frames, desc=label, leave=False, disable=None)):
         left, centre, right = views["left"], views["centre"], views["right"]
         imgs = [gray_image(v.image, o.noise, rng) for v in (left, centre, right)]
+        if theta is None:
+            theta = float(np.degrees(threshold_angle([left.camera, right.camera])))
         truth = centre.landmarks2d
         norm = frontal_d_eye(centre)
         yaw = float(np.degrees(centre.yaw))
@@ -183,37 +335,132 @@ def run_fit(o: FitBenchOptions) -> dict:
         for key, res, pred in (("moaam", res_m, pred_m), ("soaam", res_s, pred_s)):
             gm, gx = metrics.gte(pred, truth, norm)
             rows[key].append((float(gm), float(gx), float(metrics.nme(pred, truth)), res.seconds * 1e3,
-                              res.warps, yaw, res.region))
-        if i in pick:
-            marks = [(truth, (0, 0, 255)), (pred_s, (255, 128, 0)), (pred_m, (0, 255, 0))]
-            strip.append(_draw(imgs[1], marks, f"yaw {yaw:+.0f} {res_m.region}"))
-
-    result: dict = {"options": asdict(o), "gte_norm": "frontal D_eye: 3D eye distance x focal / depth",
-                    "model": {"n_params": int(model.n_params), "cached": cached,
-                                                    "train_or_load_s": train_s,
-                                                    "n_pixels": int(model.ref.n_pixels)}}
+                              int(res.warps), yaw, res.region))
+        gm_m, gx_m = rows["moaam"][-1][:2]
+        if gm_m > FAIL_GTE:
+            failures.append(_failure(i, o, centre, res_m, gm_m, gx_m, theta))
+        marks = [(truth, (0, 0, 255)), (pred_s, (255, 128, 0)), (pred_m, (0, 255, 0))]
+        tiles.append((gm_m, i, _draw(imgs[1], marks, f"yaw {yaw:+.0f} {res_m.region} {gm_m:.2f}")))
+    cell: dict = {"settings": cell_settings(o)}
     for key, r in rows.items():
         a = np.array([x[:6] for x in r], dtype=np.float64)
-        result[key] = summary(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5])
-    result["moaam"]["regions"] = {k: sum(1 for x in rows["moaam"] if x[6] == k) for k in ("R1", "R2", "R3")}
-    first = frames[0]["centre"]
-    result["kernel"] = kernel_timing(model, tables, gray_image(first.image, 0.0, rng), first.camera, rng)
-    result["moaam_tracking"] = _tracking(o, work, rng, build_from_samples, TrainingSample, track_frame)
-    # The headline speed figures (one core): the default kernel per warp at the model's reference frame,
-    # the median tracked stereo frame, the median generic MOAAM stereo frame.
-    result["kernel_us_per_warp"] = result["kernel"]["numba_us_per_warp"]
-    result["tracking_ms_median"] = result["moaam_tracking"].get("ms_per_frame_median_tracked", float("nan"))
-    result["generic_ms_median"] = result["moaam"]["ms_per_frame_median"]
+        cell[key] = summary(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5])
+    cell["moaam"]["regions"] = {k: sum(1 for x in rows["moaam"] if x[6] == k) for k in ("R1", "R2", "R3")}
+    cell["goals"] = cell_goals(cell["moaam"], cell["soaam"])
+    cell["failures"] = failures
+    cell["failure_summary"] = failure_summary(failures)
+    cell["rows"] = rows
+    worst = sorted(tiles, key=lambda t: (-t[0], t[1]))[:WORST_TILES]
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    if worst:
+        ok, png = cv2.imencode(".png", np.hstack([t[2] for t in sorted(worst, key=lambda t: t[1])]))
+        if ok:
+            atomic.write_bytes(cache.with_suffix(".png"), png.tobytes())
+            strip_path.write_bytes(png.tobytes())
+    atomic.write_text(cache, json.dumps(cell))
+    cell["strip_tiles"] = [t[2] for t in sorted(tiles, key=lambda t: t[1])]
+    cell["files"] = {"worst_strip": str(strip_path)}
+    cell["cached"] = False
+    return cell
+
+
+def worst_cell(cells: list[dict]) -> dict:
+    """The cell with the lowest MOAAM gte_mean_le_0.1 (ties: the lower gte_max_le_0.2, then the first)."""
+    return min(cells, key=lambda c: (c["moaam"]["gte_mean_le_0.1"], c["moaam"]["gte_max_le_0.2"]))
+
+
+def _public(cell: dict) -> dict:
+    return {k: v for k, v in cell.items() if k not in ("rows", "strip_tiles")}
+
+
+def run_matrix(o: FitBenchOptions, matrix: FitMatrix) -> dict:
+    """Run every cell of ``matrix`` (the other settings from ``o``); returns the JSON-ready result and
+    writes the files. The first cell also gives the single-cell keys, the kernel timing and the tracking."""
+    from facecast.aam.data import TrainingSample
+    from facecast.aam.model import build_from_samples
+    from facecast.fit.objective import KernelTables
+    from facecast.fit.tracker import track_frame
+
+    if o.budget < 200:
+        raise UsageError(f"--budget must be at least 200 warps, got {o.budget}")
+    work = Path(o.work)
+    work.mkdir(parents=True, exist_ok=True)
+    out = Path(o.out) if o.out else (Path(o.json_path).parent if o.json_path else Path("."))
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    cells, models, first_model = [], {}, None
+    for k, co in enumerate(matrix.cells(o)):
+        mkey = (co.seed, co.rig_angle)
+        if mkey not in models:
+            t = time.perf_counter()
+            model, cached = generic_model(work, co)
+            models = {mkey: (model, KernelTables.from_model(model), cached, time.perf_counter() - t)}
+        model, tables, cached, train_s = models[mkey]
+        if k == 0:
+            first_model = (model, tables, cached, train_s)
+        # each cell's own generator: its figures do not depend on the other cells or on the cache
+        rng = np.random.default_rng([co.seed, int(round(co.rig_angle * 10)), int(round(co.noise * 10))])
+        cells.append(fit_cell(co, model, tables, work, out, rng))
+    model, tables, cached, train_s = first_model
+    first = cells[0]
+    result: dict = {"options": asdict(o), "matrix_axes": asdict(matrix),
+                    "gte_norm": "frontal D_eye: 3D eye distance x focal / depth",
+                    "model": {"n_params": int(model.n_params), "cached": cached, "train_or_load_s": train_s,
+                              "n_pixels": int(model.ref.n_pixels)},
+                    "moaam": first["moaam"], "soaam": first["soaam"]}
+    files: dict = {}
+    if o.tracking:
+        from facecast.studio.datasets import read_dataset
+
+        rng = np.random.default_rng(o.seed)
+        o0 = matrix.cells(o)[0]
+        sample = _first_centre(work, o0, read_dataset)
+        image = gray_image(sample.image, 0.0, rng)
+        result["kernel"] = kernel_timing(model, tables, image, sample.camera, rng)
+        result["moaam_tracking"] = _tracking(o0, work, rng, build_from_samples, TrainingSample, track_frame)
+        # The headline speed figures (one core): the default kernel per warp at the model's reference frame,
+        # the median tracked stereo frame, the median generic MOAAM stereo frame.
+        result["kernel_us_per_warp"] = result["kernel"]["numba_us_per_warp"]
+        tracking = result["moaam_tracking"]
+        result["tracking_ms_median"] = tracking.get("ms_per_frame_median_tracked", float("nan"))
+    result["generic_ms_median"] = float(np.median([c["moaam"]["ms_per_frame_median"] for c in cells]))
+    result["matrix"] = [_public(c) for c in cells]
+    worst = worst_cell(cells)
+    result["worst"] = _public(worst)
+    result["goals_met_in_every_cell"] = bool(all(c["goals"]["all"] for c in cells))
+    result["failure_summary"] = failure_summary([f for c in cells for f in c["failures"]])
 
     from bench.plots import plot_ced
 
-    ced = plot_ced({"GTE_mean": {f"{k} GTE_mean": [x[0] for x in rows[k]] for k in rows},
-                    "GTE_max": {f"{k} GTE_max": [x[1] for x in rows[k]] for k in rows}}, out / "fit_ced.png")
-    if strip:
-        cv2.imwrite(str(out / "fit_strip.png"), np.hstack(strip))
-    result["files"] = {"ced": str(ced), "strip": str(out / "fit_strip.png")}
+    pooled = {k: [x for c in cells for x in c["rows"][k]] for k in ("moaam", "soaam")}
+    files["ced"] = str(plot_ced({"GTE_mean": {f"{k} GTE_mean": [x[0] for x in pooled[k]] for k in pooled},
+                                 "GTE_max": {f"{k} GTE_max": [x[1] for x in pooled[k]] for k in pooled}},
+                                out / "fit_ced.png"))
+    tiles = first.get("strip_tiles") or []
+    if tiles:
+        pick = np.linspace(0, len(tiles) - 1, min(8, len(tiles))).round().astype(int)
+        cv2.imwrite(str(out / "fit_strip.png"), np.hstack([tiles[i] for i in pick]))
+        files["strip"] = str(out / "fit_strip.png")
+    files["worst_strips"] = [c["files"]["worst_strip"] for c in cells]
+    result["files"] = files
     result["total_s"] = time.perf_counter() - t0
     return result
+
+
+def _first_centre(work: Path, o: FitBenchOptions, read_dataset):
+    """The first centre-camera sample of a cell's (cached) multiview set."""
+    from facecast.studio.datasets import DatasetOptions
+
+    mopt = DatasetOptions("multiview", seed=o.seed, identities=o.identities, frames=o.frames,
+                          angle_deg=o.rig_angle, background=o.background)
+    mv = cached_dataset(work / f"multiview_s{o.seed}_i{o.identities}_f{o.frames}_a{o.rig_angle:g}_"
+                        f"{o.background}", mopt)
+    return frames_by_index(read_dataset(mv))[0]["centre"]
+
+
+def run_fit(o: FitBenchOptions) -> dict:
+    """The benchmark on the one cell ``o`` describes (see :func:`run_matrix`)."""
+    return run_matrix(o, FitMatrix.single(o))
 
 
 def kernel_timing(model, tables, image: np.ndarray, camera, rng: np.random.Generator,
@@ -304,16 +551,34 @@ def _tracking(o: FitBenchOptions, work: Path, rng, build_from_samples, TrainingS
     return out
 
 
+def comma_list(kind):
+    """An argparse type: a comma list of ``kind`` values, e.g. "20,25,40" -> (20.0, 25.0, 40.0)."""
+    def parse(text: str) -> tuple:
+        try:
+            values = tuple(kind(v.strip()) for v in str(text).split(",") if v.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a comma list of {kind.__name__} values, got {text!r}"
+                                             ) from None
+        if not values:
+            raise argparse.ArgumentTypeError("expected at least one value")
+        return values
+    parse.__name__ = f"{kind.__name__} list"
+    return parse
+
+
 def fit(parser: argparse.ArgumentParser):
     parser.add_argument("--json", dest="json_path", help="write the result here as well as printing it")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--identities", type=int, default=2, help="multiview identities")
+    parser.add_argument("--seed", type=comma_list(int), default=(0,), help="seeds, a comma list")
+    parser.add_argument("--identities", type=int, default=3, help="multiview identities per cell")
     parser.add_argument("--frames", type=int, default=19, help="multiview frames per identity (yaw sweep)")
     parser.add_argument("--learning-identities", type=int, default=8)
     parser.add_argument("--expressions", type=int, default=4, help="learning expressions per identity")
-    parser.add_argument("--rig-angle", type=float, default=25.0, help="degrees between neighbouring cameras")
-    parser.add_argument("--noise", type=float, default=0.0, help="Gaussian image noise sigma (grey levels)")
-    parser.add_argument("--background", default="random")
+    parser.add_argument("--rig-angle", type=comma_list(float), default=(25.0,),
+                        help="degrees between neighbouring cameras, a comma list")
+    parser.add_argument("--noise", type=comma_list(float), default=(0.0,),
+                        help="Gaussian image noise sigmas (grey levels), a comma list")
+    parser.add_argument("--background", type=comma_list(str), default=("random",),
+                        help="backgrounds (random, plain, gradient, cluttered), a comma list")
     parser.add_argument("--budget", type=int, default=3200, help="MOAAM warps per frame")
     parser.add_argument("--soaam-budget", type=int, default=None, help="SOAAM warps (default budget/2)")
     parser.add_argument("--gamer-frames", type=int, default=100)
@@ -324,16 +589,29 @@ def fit(parser: argparse.ArgumentParser):
                         help="generic start: the coarse stereo template search, or uniform in the search box")
     parser.add_argument("--no-detrend", dest="detrend", action="store_false",
                         help="z-scored textures in the objective instead of removing a shading plane")
+    parser.add_argument("--operators", default="default", choices=OPERATORS,
+                        help="the fit's reproduction operators: the fitter's default, the paper's (two-point "
+                             "crossover, Gaussian mutation) or SBX with polynomial mutation")
+    parser.add_argument("--check", action="store_true",
+                        help="the plausibility check: reject mirror-flipped and over-turned solutions")
+    parser.add_argument("--no-tracking", dest="tracking", action="store_false",
+                        help="skip the tracking run and the kernel timing")
+    parser.add_argument("--fresh", action="store_true", help="refit cells found in the cache")
     parser.add_argument("--track-budget", type=int, default=None, help="tracking warps per frame")
     parser.add_argument("--track-pop", type=int, default=None, help="tracking population")
     parser.add_argument("--track-pixel-step", type=int, default=None,
                         help="tracking samples every N-th reference pixel")
-    parser.add_argument("--work", default=".cache/bench-fit", help="dataset and model cache folder")
+    parser.add_argument("--work", default=".cache/bench-fit", help="dataset, model and cell cache folder")
     parser.add_argument("--out", default=None, help="folder for the PNGs (default: next to --json)")
 
     def run(args: argparse.Namespace) -> int:
-        o = FitBenchOptions(**{k: getattr(args, k) for k in FitBenchOptions.__dataclass_fields__})
-        result = run_fit(o)
+        axes = {"seed": args.seed, "rig_angle": args.rig_angle, "noise": args.noise,
+                "background": args.background}
+        values = {k: getattr(args, k) for k in FitBenchOptions.__dataclass_fields__ if k not in axes}
+        o = FitBenchOptions(**values, **{k: v[0] for k, v in axes.items()})
+        matrix = FitMatrix(seeds=args.seed, rig_angles=args.rig_angle, noises=args.noise,
+                           backgrounds=args.background)
+        result = run_matrix(o, matrix)
         emit(result, o.json_path)
         return 0
 

@@ -176,3 +176,19 @@ def test_coarse_yaw_first_search_agrees_with_the_exhaustive_one(model, tables, r
     quick = coarse.coarse_candidates(model, tables, imgs, stereo, n_best=1, keep_yaws=3)[0]
     assert quick.score <= full[0].score + 1e-12
     assert abs(quick.yaw - x[tables.n_params + 1]) <= np.radians(16.0)
+
+
+def test_pivot_prior_weighs_against_heads_far_off_the_aim_axis(model, tables, rig):
+    # a head whose pivot sits 6 cm off the axis: found without the prior, pulled towards the axis by a
+    # prior far heavier than any correlation difference
+    x, frame = _turned_frame(model, rig, 20.0, (0.06, 0.0), 2)
+    stereo = [rig.cameras[0], rig.cameras[2]]
+    images = [frame.images[0], frame.images[2]]
+
+    def pivot_x(weight):
+        found = coarse.coarse_search(model, tables, images, stereo, pivot_prior=weight)
+        return found.centroid[0] - coarse.face_offset(found.yaw, found.pitch)[0]
+
+    assert abs(pivot_x(0.0) - 0.06) < 0.015
+    assert abs(pivot_x(50.0)) < 0.02
+    assert coarse.PIVOT_PRIOR_WEIGHT * (0.06 / coarse.PIVOT_PRIOR_RADIUS) ** 2 < 0.1  # the default is soft

@@ -181,3 +181,81 @@ def test_first_occurrence_equals_numpy_unique():
     expected = np.zeros(len(X), dtype=bool)
     expected[first] = True
     np.testing.assert_array_equal(ga.first_occurrence(X), expected)
+
+
+SBX_PM = dict(crossover="sbx", mutation="polynomial")
+
+
+def _run_zdt4(ops, seed, n_gen=300, pop=100):
+    problem = get_problem("zdt4")
+    rng = np.random.default_rng(seed)
+    state = nsga2.nsga2_init(problem.xl, problem.xu, pop, rng, ops=ops)
+    for _ in range(n_gen):
+        X = nsga2.nsga2_ask(state, rng)
+        state = nsga2.nsga2_tell(state, X, problem.evaluate(X))
+    return IGD(problem.pareto_front())(state.F[state.front()])
+
+
+def _zdt4_ratio(seed):
+    problem = get_problem("zdt4")
+    ours = _run_zdt4(Operators(mutation_prob=1.0 / problem.n_var, **SBX_PM), seed)
+    res = minimize(problem, NSGA2(pop_size=100), ("n_gen", 300), seed=seed, verbose=False)
+    return ours, IGD(problem.pareto_front())(res.F)
+
+
+# ZDT4 (10 variables, 21^9 local fronts) at the budget of the issue: population 100, 300 generations.
+# pymoo takes several seconds per run, so the default run checks seed 1 and the long run seeds 2-3.
+def test_zdt4_sbx_pm_igd_within_1_5x_of_pymoo():
+    ours, theirs = _zdt4_ratio(1)
+    assert ours <= 1.5 * theirs, (ours, theirs)
+
+
+@pytest.mark.long
+@pytest.mark.parametrize("seed", [2, 3])
+def test_zdt4_sbx_pm_igd_within_1_5x_of_pymoo_other_seeds(seed):
+    ours, theirs = _zdt4_ratio(seed)
+    assert ours <= 1.5 * theirs, (ours, theirs)
+
+
+def test_zdt4_paper_operators_stay_on_a_local_front():
+    # what the SBX test discriminates: the paper's operators, same budget, stay far off (IGD ~0.4)
+    paper = _run_zdt4(Operators(mutation_sigma=0.07, mutation_prob=0.3), 1)
+    sbx = _run_zdt4(Operators(mutation_prob=0.1, **SBX_PM), 1)
+    assert sbx * 10 < paper, (sbx, paper)
+
+
+def test_sbx_children_keep_bounds_mean_and_spread_with_eta():
+    rng = np.random.default_rng(0)
+    low, high = np.zeros(6), np.ones(6)
+    A = rng.random((4000, 6)) * 0.5 + 0.25
+    B = rng.random((4000, 6)) * 0.5 + 0.25
+    c1, c2 = ga.sbx_crossover(A, B, low, high, 1.0, 15.0, 1.0, rng)
+    assert np.all(c1 >= 0) and np.all(c1 <= 1) and np.all(c2 >= 0) and np.all(c2 <= 1)
+    mid = 0.5 * (A + B)
+    assert np.all(np.minimum(c1, c2) <= mid + 1e-12) and np.all(np.maximum(c1, c2) >= mid - 1e-12)
+    far1, far2 = ga.sbx_crossover(A, B, low - 1e6, high + 1e6, 1.0, 15.0, 1.0, rng)
+    np.testing.assert_allclose(far1 + far2, A + B, atol=1e-6)  # bounds far away: symmetric about the mean
+    spread = {}
+    for eta in (2.0, 30.0):
+        d1, d2 = ga.sbx_crossover(A, B, low, high, 1.0, eta, 1.0, np.random.default_rng(1))
+        spread[eta] = np.median(np.abs(np.abs(d1 - d2) / np.maximum(np.abs(A - B), 1e-9) - 1.0))
+    assert spread[30.0] < spread[2.0]  # larger index: children nearer their parents
+    same, _ = ga.sbx_crossover(A, B, low, high, 0.0, 15.0, 1.0, rng)
+    np.testing.assert_array_equal(same, A)  # no crossover: copies
+
+
+def test_polynomial_mutation_keeps_bounds_and_shrinks_with_eta():
+    rng = np.random.default_rng(0)
+    low, high = np.array([0.0, -5.0, 2.0]), np.array([1.0, 5.0, 2.0])  # the last gene has no range
+    X = np.vstack([np.full((3000, 3), [0.5, 0.0, 2.0]), np.full((3000, 3), [1.0, -5.0, 2.0])])
+    steps = {}
+    for eta in (3.0, 50.0):
+        M = ga.polynomial_mutation(X, low, high, 1.0, eta, np.random.default_rng(2))
+        assert np.all(M >= low) and np.all(M <= high)
+        np.testing.assert_array_equal(M[:, 2], 2.0)
+        steps[eta] = np.std(M[:3000, 1] - X[:3000, 1])
+    assert steps[50.0] < steps[3.0]
+    M = ga.polynomial_mutation(X, low, high, 0.0, 20.0, rng)
+    np.testing.assert_array_equal(M, X)  # chance 0: unchanged
+    with pytest.raises(UsageError):
+        Operators(crossover="uniform")

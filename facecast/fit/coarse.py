@@ -32,6 +32,12 @@ GRID_STEP = 0.004  # metres between position hypotheses
 # more cameras only (STEREO_KEEP_YAWS).
 KEEP_YAWS = None
 STEREO_KEEP_YAWS = 5
+# A soft prior that the head turns about a pivot near the rig's aim point (the world origin): each
+# hypothesis' score loses PIVOT_PRIOR_WEIGHT x (pivot distance from the aim axis / PIVOT_PRIOR_RADIUS)^2.
+# At profile views the mean-face template also matches the far side of the head, placing a face turned
+# the wrong way with its pivot 15 cm or more off the axis; the prior weighs against those. 0 turns it off.
+PIVOT_PRIOR_WEIGHT = 0.15
+PIVOT_PRIOR_RADIUS = 0.1
 
 
 @dataclass(frozen=True)
@@ -107,6 +113,54 @@ def _templates(model, tables, cameras: Sequence[Camera], angles, downsample: int
     return _CACHE[key][2]
 
 
+_HYPO: dict = {}
+
+
+def _hypotheses(cameras, tpls, angles, grid: np.ndarray, depths, downsample: int, map_shapes):
+    """A function j -> (points (n_h, 3), per camera None (no usable template) or (flat (n_h,) int64 index
+    into the correlation map, ok (n_h,) bool, the hypothesis lands on the map), the squared distance (n_h,)
+    of each hypothesis' head pivot from the aim axis), cached per rig, templates, grid and image sizes."""
+    key = (id(tpls), grid.shape, float(grid[0, 0]), float(grid[-1, 1]), downsample, tuple(map_shapes),
+           None if depths is None else tuple(float(z) for z in depths))
+    hit = _HYPO.get(key)
+    if hit is None or hit[0] is not tpls:
+        if len(_HYPO) > 16:
+            _HYPO.clear()
+        hit = (tpls, {}, {})
+        _HYPO[key] = hit
+    _, per_angle, projected = hit
+
+    def get(j):
+        if j in per_angle:
+            return per_angle[j]
+        yaw, pitch, _ = angles[j]
+        zs = (float(face_offset(yaw, pitch)[2]),) if depths is None else tuple(float(z) for z in depths)
+        if zs not in projected:
+            pts = np.vstack([np.column_stack([grid, np.full(len(grid), z)]) for z in zs])  # (n_h, 3)
+            projected[zs] = (pts, [cam.project(pts) for cam in cameras])
+        points, proj = projected[zs]
+        per_cam = []
+        for k in range(len(cameras)):
+            t = tpls[k][j]
+            hs, ws = map_shapes[k]
+            if t is None or t[0].shape[0] >= hs or t[0].shape[1] >= ws:
+                per_cam.append(None)
+                continue
+            tpl, c0, tl0 = t
+            rh, rw = hs - tpl.shape[0] + 1, ws - tpl.shape[1] + 1  # the correlation map's size
+            uv, depth = proj[k]
+            loc = tl0 + (uv - c0) / downsample  # the crop's top-left for each hypothesis
+            ix = np.round(loc[:, 0]).astype(np.int64)
+            iy = np.round(loc[:, 1]).astype(np.int64)
+            ok = (depth > 1e-6) & (ix >= 0) & (iy >= 0) & (ix < rw) & (iy < rh)
+            per_cam.append((np.where(ok, iy * rw + ix, 0), ok))
+        pivot = points[:, :2] - face_offset(yaw, pitch)[:2]
+        per_angle[j] = (points, per_cam, (pivot ** 2).sum(axis=1))
+        return per_angle[j]
+
+    return get
+
+
 def coarse_search(model, tables, images: Sequence[np.ndarray], cameras: Sequence[Camera], **kw) -> CoarsePose:
     """The best (centroid, yaw) hypothesis for images (H, W) seen by calibrated cameras; see the
     module docstring and :func:`coarse_candidates` for the keywords."""
@@ -117,13 +171,16 @@ def coarse_candidates(model, tables, images: Sequence[np.ndarray], cameras: Sequ
                       n_best: int = 3, yaws=COARSE_YAWS, pitches=COARSE_PITCHES, scales=COARSE_SCALES,
                       depths=None,
                       downsample: int = 2, grid_step: float = GRID_STEP, margin: float = 0.05,
-                      keep_yaws: int | None = KEEP_YAWS) -> list[CoarsePose]:
+                      keep_yaws: int | None = KEEP_YAWS, pivot_prior: float | None = None
+                      ) -> list[CoarsePose]:
     """The ``n_best`` best hypotheses, best first, each the best position for its own yaw and pitch
     (so they differ in angles). ``depths``: None for the pivot prior, else a sequence of centroid
     depths (world z, metres) to search. Pure and deterministic; costs no warps (one correlation map
     per camera and angle pair). ``keep_yaws``: search every yaw at the middle pitch and scale first,
     then all pitches and scales only at the ``keep_yaws`` best yaws (about a third of the correlation
-    maps for the defaults); None: every combination."""
+    maps for the defaults); None: every combination. ``pivot_prior``: the weight of the pivot prior
+    (None: PIVOT_PRIOR_WEIGHT)."""
+    pivot_prior = PIVOT_PRIOR_WEIGHT if pivot_prior is None else float(pivot_prior)
     cameras = list(cameras)
     if len(images) != len(cameras) or not cameras:
         raise UsageError(f"give one image per camera: {len(images)} images for {len(cameras)} cameras")
@@ -142,33 +199,24 @@ def coarse_candidates(model, tables, images: Sequence[np.ndarray], cameras: Sequ
     gy = np.arange(lo[1], hi[1] + 1e-9, grid_step)
     GX, GY = np.meshgrid(gx, gy)
     grid = np.column_stack([GX.ravel(), GY.ravel()])
-    projected: dict = {}  # centroid depths -> (points, per-camera (pixels, in front)), shared by the angles
+    # Where each hypothesis lands in each camera's correlation map depends on the rig, the templates and
+    # the grid only: computed once per angle and kept with the templates (the image only gives the map).
+    hypo = _hypotheses(cameras, tpls, angles, grid, depths, downsample, [hp.shape for hp in hps])
 
     def score(j):
         yaw, pitch, scale = angles[j]
-        zs = (float(face_offset(yaw, pitch)[2]),) if depths is None else tuple(float(z) for z in depths)
-        if zs not in projected:
-            pts = np.vstack([np.column_stack([grid, np.full(len(grid), z)]) for z in zs])  # (n_h, 3)
-            projected[zs] = (pts, [cam.project(pts) for cam in cameras])
-        points, proj = projected[zs]
-        n_h = len(points)
-        total = np.zeros(n_h)
+        points, per_cam, pivot_sq = hypo(j)
+        total = np.zeros(len(points))
+        if pivot_prior > 0:
+            total -= (pivot_prior * len(cameras) / PIVOT_PRIOR_RADIUS ** 2) * pivot_sq
         n_used = 0
         for k in range(len(cameras)):
-            t = tpls[k][j]
-            hp = hps[k]
-            if t is None or t[0].shape[0] >= hp.shape[0] or t[0].shape[1] >= hp.shape[1]:
+            if per_cam[k] is None:
                 continue
             n_used += 1
-            tpl, c0, tl0 = t
-            res = cv2.matchTemplate(hp, tpl, cv2.TM_CCOEFF_NORMED)
-            uv, depth = proj[k]
-            loc = tl0 + (uv - c0) / downsample  # the crop's top-left for each hypothesis
-            ix = np.round(loc[:, 0]).astype(np.int64)
-            iy = np.round(loc[:, 1]).astype(np.int64)
-            ok = (depth > 1e-6) & (ix >= 0) & (iy >= 0) & (ix < res.shape[1]) & (iy < res.shape[0])
-            total[ok] += res[iy[ok], ix[ok]]
-            total[~ok] -= 1.0
+            flat, ok = per_cam[k]
+            res = cv2.matchTemplate(hps[k], tpls[k][j][0], cv2.TM_CCOEFF_NORMED)
+            total += np.where(ok, res.ravel()[flat], -1.0)
         if n_used == 0:
             return None
         i = int(np.argmax(total))

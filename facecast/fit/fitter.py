@@ -10,7 +10,9 @@ drawn at several yaws and pitches, matched in all cameras jointly, gives a pose 
 turning about the neck), and the optimiser searches a small box around it. ``init="box"`` starts
 uniformly in a box from a face detector, else the whole image. The search compares high-passed
 textures (:func:`highpass_tables`), which ignore the shading that a weak generic model otherwise
-matches to any smooth skin or background.
+matches to any smooth skin or background. With ``reject_flips`` a plausibility check
+(:mod:`facecast.fit.plausible`) weighs the start, and the best chromosome once in the middle of the search,
+against their mirror flip and turned-back re-posings.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import numpy as np
 
 from ..errors import UsageError
 from ..geometry import Camera
-from . import ga, nsga2, start
+from . import ga, nsga2, plausible, start
 from .objective import KERNELS, KernelTables, evaluate, geometry, stack_images, subsample_tables
 from .start import SearchBox, Start
 from .switch import YAW_GENE, decide
@@ -34,6 +36,14 @@ INITS = ("coarse", "box", "landmarks")
 # Generic fits compare high-passed textures (see highpass_tables): the Gaussian's sigma in reference-frame
 # pixels (about 1 cm on a life-size face for the default 64-pixel frame).
 HIGHPASS_SIGMA_REF_PX = 4.5
+# The reproduction operators: the paper's (two-point crossover, Gaussian mutation; more mutation than the
+# textbook 1/d: the population is small compared with the search box) and Deb's (simulated binary crossover,
+# polynomial mutation). Either follows the mutation step schedule (sigma_start -> sigma_end).
+PAPER_OPS = ga.Operators(crossover_prob=0.9, mutation_prob=0.25, mutation_sigma=0.08)
+# Probes per candidate of the plausibility check at the start and in the middle of the search.
+START_PROBES = 12
+CHECK_PROBES = 6
+SBX_OPS = ga.Operators(crossover_prob=0.9, mutation_prob=0.25, crossover="sbx", mutation="polynomial")
 
 
 @dataclass(frozen=True)
@@ -68,6 +78,15 @@ class FitSettings:
     :func:`objective.subsample_tables`; 2: half of them, each warp about twice as fast); the reported
     errors use all of them. refine: polish the best chromosome with a local search afterwards
     (:func:`refine_local`; its warps are counted).
+    ops: the reproduction operators, PAPER_OPS (two-point crossover, Gaussian mutation; the default: on
+    the studio matrix SBX_OPS, simulated binary crossover with polynomial mutation, fitted no better,
+    though it is far better on multimodal test problems such as ZDT4) or any :class:`ga.Operators`.
+    reject_flips: the plausibility check of generic fits from the coarse or landmarks start
+    (:mod:`facecast.fit.plausible`): the start, and once more the best chromosome at ``switch_after``,
+    are scored against their mirror flip and their turned-back re-posings; when one of those wins, the
+    search box moves to it (the second time the population starts again there). Its warps are counted.
+    Off by default: on the studio matrix it moved few fits, because where fits fail (profiles) the
+    objective scores the wrong pose about as well as the right one.
     """
 
     mode: str = "moaam"
@@ -75,8 +94,7 @@ class FitSettings:
     warps_per_camera: int = 1600
     pop_size: int = 100
     switch_after: int | None = None
-    # More mutation than the textbook 1/d: the population is small compared with the search box.
-    ops: ga.Operators = ga.Operators(crossover_prob=0.9, mutation_prob=0.25, mutation_sigma=0.08)
+    ops: ga.Operators = PAPER_OPS
     sigma_start: float = 0.15
     sigma_end: float = 0.01
     init: str = "coarse"
@@ -88,6 +106,7 @@ class FitSettings:
     highpass: float | str | None = "auto"
     pixel_step: int = 1
     refine: bool = False
+    reject_flips: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in FIT_MODES:
@@ -119,7 +138,10 @@ class FitResult:
     camera; mode: "moaam" or "soaam"; region: "R1", "R2" or "R3"; cameras_used: the cameras the final
     generations optimised; warps: warps spent; generations; seconds: wall time; front_size: the final
     Pareto front's size (1 for a single objective); history: best (summed) error per generation;
-    reinitialised: the tracker lost the face and fell back to a generic fit.
+    reinitialised: the tracker lost the face and fell back to a generic fit; start_pose: the start's
+    pose genes (6,) (None for a start spread uniformly over a box); rejected: solutions the plausibility
+    check (``FitSettings.reject_flips``) turned down; check: why the check last moved the fit ("mirror",
+    "over-turned", or "" when nothing was rejected).
     """
 
     C: np.ndarray
@@ -138,6 +160,9 @@ class FitResult:
     reinitialised: bool = False
     tz: float = 0.0
     depth_gene: bool = False
+    start_pose: np.ndarray | None = None
+    rejected: int = 0
+    check: str = ""
 
     @property
     def x(self) -> np.ndarray:
@@ -169,9 +194,9 @@ def fit_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], *,
         raise UsageError("init 'landmarks' needs landmarks=, one (68, 2) array or None per camera (from a "
                          "localiser, facecast.locate), and landmarks= needs init 'landmarks'")
     problem = _set_up(model, images, cameras, settings, prior, tables)
-    begin = _start(problem, settings, rng, box, prior, seed_sigma, landmarks)
+    begin, moved = _start(problem, settings, rng, box, prior, seed_sigma, landmarks)
     run = _search(problem, settings, begin, rng)
-    return _result(problem, settings, begin.box, run, t0)
+    return _result(problem, settings, begin, run, t0, moved)
 
 
 @dataclass(frozen=True, eq=False)
@@ -220,8 +245,26 @@ def _set_up(model, images, cameras, settings: FitSettings, prior: FitResult | No
 
 
 def _start(problem: _Problem, settings: FitSettings, rng: np.random.Generator, box: SearchBox | None,
-           prior: FitResult | None, seed_sigma, landmarks=None) -> Start:
-    """The start stage: the search box and the first population's seed.
+           prior: FitResult | None, seed_sigma, landmarks=None) -> tuple[Start, str]:
+    """The start stage: :func:`_first_start`, then for a generic fit's coarse or landmarks start with
+    ``settings.reject_flips`` the plausibility check (:func:`start.checked_start`): the start against its
+    mirror flip and turned-back re-posings on the search objective, the box moved to the winner. Returns
+    the start and the check's reason for moving it ("" when it stood or was not checked)."""
+    begin = _first_start(problem, settings, rng, box, prior, seed_sigma, landmarks)
+    if not settings.reject_flips or prior is not None or box is not None:
+        return begin, ""
+    # the check's probes (at most four candidates) must leave room for a few generations
+    n_cam = len(problem.cameras)
+    if begin.warps + 4 * START_PROBES * n_cam + 3 * settings.pop_size * n_cam > problem.budget:
+        return begin, ""
+    return start.checked_start(problem.model, begin, problem.search_images, problem.cameras, rng,
+                               search_tables=problem.search_tables, min_visible=settings.min_visible,
+                               kernel=settings.kernel, detrend=settings.detrend, n_probe=START_PROBES)
+
+
+def _first_start(problem: _Problem, settings: FitSettings, rng: np.random.Generator, box: SearchBox | None,
+                 prior: FitResult | None, seed_sigma, landmarks=None) -> Start:
+    """The search box and the first population's seed.
 
     A tracked fit (``prior``) starts around the prior, in ``box`` or else the detector's box; a fit
     given a ``box`` starts uniformly in it; a generic fit starts as ``settings.init`` says.
@@ -283,6 +326,9 @@ class _Search:
     history: tuple[float, ...]
     warps: int
     switch_after: int
+    rejected: int = 0
+    box: SearchBox | None = None
+    reason: str = ""
 
 
 def _search(problem: _Problem, settings: FitSettings, begin: Start, rng: np.random.Generator) -> _Search:
@@ -302,12 +348,15 @@ def _search(problem: _Problem, settings: FitSettings, begin: Start, rng: np.rand
     history: list[float] = []
     stacked: dict = {}
     warps = begin.warps
+    # the mid-search check: generic fits from a movable start (coarse or landmarks), once, at switch_after
+    checkable = settings.reject_flips and begin.half_width is not None
+    rejected, reason = 0, ""
     init = nsga2.nsga2_init if multi else ga.ga_init
     state = init(box.low, box.high, pop_size, rng, seed=begin.seed, seed_sigma=begin.seed_sigma, ops=ops)
     while warps + pop_size * len(active) <= problem.budget:
         frac = min(state.generation / max(n_gen_expected - 1, 1), 1.0)
         sigma = settings.sigma_start * (settings.sigma_end / settings.sigma_start) ** frac
-        state = replace(state, ops=replace(ops, mutation_sigma=sigma))
+        state = replace(state, ops=ga.scheduled(ops, sigma))
         X = nsga2.nsga2_ask(state, rng) if multi else ga.ga_ask(state, rng)
         if active not in stacked:  # the active cameras' images, stacked once for the fused kernel
             stacked[active] = _stacked([problem.search_images[k] for k in active], settings.kernel)
@@ -317,6 +366,24 @@ def _search(problem: _Problem, settings: FitSettings, begin: Start, rng: np.rand
         if multi:
             state = nsga2.nsga2_tell(state, X, ev.F)
             history.append(float(state.F.sum(axis=1).min()))
+        else:
+            state = ga.ga_tell(state, X, ev.F.sum(axis=1))
+            history.append(state.best_f)
+        # room for the probes (at most four candidates) and a few generations around a re-posing
+        room = warps + (4 * CHECK_PROBES + 3 * pop_size) * len(active) <= problem.budget
+        if checkable and state.generation == switch_after and room:
+            checkable = False
+            best = state.X[_best_multi(state.F, state.rank)] if multi else state.X[0]
+            moved, spent = _check_search(problem, settings, begin, best, stacked[active],
+                                         [cameras[k] for k in active], rng)
+            warps += spent
+            if moved is not None:  # a re-posing beat the search so far: start again around it
+                box, reason = moved[0], moved[2]
+                rejected += 1
+                state = init(box.low, box.high, pop_size, rng, seed=moved[1], seed_sigma=begin.seed_sigma,
+                             ops=ops)
+                continue
+        if multi:
             if state.generation == switch_after:
                 d = decide(state.X[: pop_size // 2, n_c + YAW_GENE], cameras)
                 region = d.region
@@ -326,19 +393,36 @@ def _search(problem: _Problem, settings: FitSettings, begin: Start, rng: np.rand
                     if depth:  # one camera cannot tell depth from scale: freeze tz where the views put it
                         tz = float(np.median(state.X[: pop_size // 2, n_c + 6]))
                         state = _freeze_gene(state, n_c + 6, tz)
-        else:
-            state = ga.ga_tell(state, X, ev.F.sum(axis=1))
-            history.append(state.best_f)
     if state.F is None:
         raise UsageError("the budget ran out before the first population was evaluated")
     return _Search(state=state, active=active, multi=multi, region=region, history=tuple(history),
-                   warps=warps, switch_after=switch_after)
+                   warps=warps, switch_after=switch_after, rejected=rejected, box=box, reason=reason)
 
 
-def _result(problem: _Problem, settings: FitSettings, box: SearchBox, run: _Search, t0: float) -> FitResult:
+def _check_search(problem: _Problem, settings: FitSettings, begin: Start, best: np.ndarray, images, cameras,
+                  rng: np.random.Generator):
+    """The plausibility check in the middle of a generic search: the best chromosome so far against its
+    mirror flip and turned-back re-posings (:func:`plausible.rank_start`, a few probes each, on the search
+    objective of the cameras in use). Returns (None or (box moved to the winner, its chromosome, reason),
+    warps spent)."""
+    depth = best.size == problem.tables.n_params + 7
+    whole = start.search_box(problem.model, problem.cameras, None, use_detector=False, depth=depth)
+    sigma = begin.seed_sigma if begin.seed_sigma is not None else 0.05 * (whole.high - whole.low)
+    ranked = plausible.rank_start(problem.search_tables, best, sigma, images, cameras, rng, low=whole.low,
+                                  high=whole.high, n_probe=CHECK_PROBES, min_visible=settings.min_visible,
+                                  kernel=settings.kernel, detrend=settings.detrend)
+    if not ranked.reason:
+        return None, ranked.warps
+    box = whole.around(ranked.x, begin.half_width)
+    return (box, np.clip(ranked.x, box.low, box.high), ranked.reason), ranked.warps
+
+
+def _result(problem: _Problem, settings: FitSettings, begin: Start, run: _Search, t0: float,
+            moved: str = "") -> FitResult:
     """The result stage: the best chromosome (NSGA-II: the compromise on the first front), optionally
     refined, scored on the plain objective in every camera, with its landmarks and their visibility."""
     tables, cameras, state = problem.tables, problem.cameras, run.state
+    box = run.box if run.box is not None else begin.box
     n_c = tables.n_params
     if run.multi:
         best = state.X[_best_multi(state.F, state.rank)]
@@ -372,7 +456,19 @@ def _result(problem: _Problem, settings: FitSettings, box: SearchBox, run: _Sear
                      mode=settings.mode, region=region, cameras_used=tuple(run.active), warps=warps,
                      generations=state.generation, seconds=time.perf_counter() - t0,
                      front_size=front_size, history=run.history,
-                     tz=float(best[n_c + 6]) if depth else 0.0, depth_gene=depth)
+                     tz=float(best[n_c + 6]) if depth else 0.0, depth_gene=depth,
+                     start_pose=_start_pose(begin, n_c, settings.pop_size),
+                     rejected=run.rejected + int(bool(moved)), check=run.reason or moved)
+
+
+def _start_pose(begin: Start, n_c: int, pop_size: int) -> np.ndarray | None:
+    """The start's pose genes (6,), or None for a start spread uniformly over a box (no one pose)."""
+    seed = np.asarray(begin.seed, dtype=np.float64)
+    if seed.ndim == 2 and len(seed) >= pop_size:
+        return None
+    pose = np.atleast_2d(seed)[0, n_c:n_c + 6].copy()
+    pose.setflags(write=False)
+    return pose
 
 
 def _best_multi(F: np.ndarray, rank: np.ndarray) -> int:

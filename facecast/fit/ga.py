@@ -1,6 +1,7 @@
 """Single-objective genetic algorithm (SOAAM, paper sec. 4.2.1) in ask/tell style, and the
-reproduction operators it shares with NSGA-II: tournament selection, two-point crossover,
-Gaussian mutation, genes clipped to their bounds.
+reproduction operators it shares with NSGA-II: tournament selection, then either the paper's two-point
+crossover and Gaussian mutation or Deb's simulated binary crossover (SBX) and polynomial mutation, genes
+kept within their bounds.
 
 The caller owns the loop::
 
@@ -17,7 +18,7 @@ MOAAM differ only in how they rank.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -31,11 +32,20 @@ def frozen(a, dtype=np.float64) -> np.ndarray:
     return arr
 
 
+CROSSOVERS = ("two_point", "sbx")
+MUTATIONS = ("gaussian", "polynomial")
+
+
 @dataclass(frozen=True)
 class Operators:
     """Reproduction settings shared by GA and NSGA-II.
 
-    crossover_prob: chance a parent pair undergoes two-point crossover (else children are copies).
+    crossover: "two_point" (the paper's: a contiguous gene segment swapped) or "sbx" (simulated binary
+    crossover, Deb & Agrawal 1995, bounded form: each gene of a pair, with chance ``sbx_gene_prob``, spread
+    about the parents' mean by a factor drawn with index ``eta_crossover``; larger eta: children
+    closer to their parents). crossover_prob: chance a parent pair is crossed (else children are copies).
+    mutation: "gaussian" (the paper's: N(0, (mutation_sigma * range)^2)) or "polynomial" (Deb's bounded
+    polynomial mutation with index ``eta_mutation``; steps shrink near the bounds, never leave them).
     mutation_prob: per-gene mutation chance; None -> 1 / n_genes.
     mutation_sigma: Gaussian step as a fraction of each gene's range, scalar or (d,).
     tournament_size: contestants per tournament.
@@ -45,6 +55,20 @@ class Operators:
     mutation_prob: float | None = None
     mutation_sigma: float | tuple = 0.1
     tournament_size: int = 2
+    crossover: str = "two_point"
+    mutation: str = "gaussian"
+    eta_crossover: float = 15.0
+    eta_mutation: float = 20.0
+    sbx_gene_prob: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.crossover not in CROSSOVERS:
+            raise UsageError(f"crossover must be one of {CROSSOVERS}, got {self.crossover!r}")
+        if self.mutation not in MUTATIONS:
+            raise UsageError(f"mutation must be one of {MUTATIONS}, got {self.mutation!r}")
+        if not (self.eta_crossover >= 0 and self.eta_mutation >= 0):
+            raise UsageError(f"the distribution indices must be >= 0, got eta_crossover {self.eta_crossover} "
+                             f"and eta_mutation {self.eta_mutation}")
 
 
 DEFAULT_OPS = Operators()
@@ -113,16 +137,92 @@ def gaussian_mutation(X: np.ndarray, low: np.ndarray, high: np.ndarray, prob: fl
     return np.clip(X + np.where(hit, step, 0.0), low, high)
 
 
+def _sbx_spread(u: np.ndarray, alpha: np.ndarray, eta: float) -> np.ndarray:
+    """The bounded SBX spread factor beta_q for uniforms u and the bound terms alpha (same shapes)."""
+    e = 1.0 / (eta + 1.0)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        inner = np.where(u <= 1.0 / alpha, u * alpha, 1.0 / np.maximum(2.0 - u * alpha, 1e-300))
+        return np.power(np.maximum(inner, 0.0), e)
+
+
+def sbx_crossover(A: np.ndarray, B: np.ndarray, low: np.ndarray, high: np.ndarray, prob: float, eta: float,
+                  gene_prob: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Simulated binary crossover, bounded form. A, B: (n, d) parent pairs -> two (n, d) children.
+
+    A pair is crossed with chance ``prob``, each of its genes with chance ``gene_prob`` (genes where the
+    parents agree stay); a crossed gene's two children lie symmetrically about the parents' mean, at a
+    spread drawn so that children stay within [low, high]; which child goes to which side is a coin.
+    """
+    n, d = A.shape
+    y1, y2 = np.minimum(A, B), np.maximum(A, B)
+    gap = y2 - y1
+    cross = (rng.random((n, 1)) < prob) & (rng.random((n, d)) < gene_prob) & (gap > 1e-14)
+    u = rng.random((n, d))
+    flip = rng.random((n, d)) < 0.5
+    safe = np.where(gap > 1e-14, gap, 1.0)
+    with np.errstate(over="ignore", divide="ignore"):
+        alpha_lo = 2.0 - np.power(1.0 + 2.0 * (y1 - low) / safe, -(eta + 1.0))
+        alpha_hi = 2.0 - np.power(1.0 + 2.0 * (high - y2) / safe, -(eta + 1.0))
+    mid = 0.5 * (y1 + y2)
+    c_lo = np.clip(mid - 0.5 * _sbx_spread(u, alpha_lo, eta) * gap, low, high)
+    c_hi = np.clip(mid + 0.5 * _sbx_spread(u, alpha_hi, eta) * gap, low, high)
+    first, second = np.where(flip, c_hi, c_lo), np.where(flip, c_lo, c_hi)
+    return np.where(cross, first, A), np.where(cross, second, B)
+
+
+def polynomial_mutation(X: np.ndarray, low: np.ndarray, high: np.ndarray, prob: float, eta: float,
+                        rng: np.random.Generator) -> np.ndarray:
+    """Deb's bounded polynomial mutation of each gene with chance ``prob``. X: (n, d) -> (n, d).
+
+    The step, a fraction of the gene's range, follows a polynomial density of index ``eta`` scaled so
+    the gene stays within [low, high]. Genes with zero range stay.
+    """
+    n, d = X.shape
+    span = high - low
+    safe = np.where(span > 0, span, 1.0)
+    hit = rng.random((n, d)) < prob
+    u = rng.random((n, d))
+    e = eta + 1.0
+    d_lo = np.clip((X - low) / safe, 0.0, 1.0)
+    d_hi = np.clip((high - X) / safe, 0.0, 1.0)
+    down = 2.0 * u + (1.0 - 2.0 * u) * np.power(1.0 - d_lo, e)
+    up = 2.0 * (1.0 - u) + 2.0 * (u - 0.5) * np.power(1.0 - d_hi, e)
+    step = np.where(u <= 0.5, np.power(down, 1.0 / e) - 1.0, 1.0 - np.power(up, 1.0 / e))
+    out = X + np.where(hit & (span > 0), step * span, 0.0)
+    return np.clip(out, low, high)
+
+
+def polynomial_index(sigma: float) -> float:
+    """The polynomial mutation index whose steps (at mid-range) have standard deviation ``sigma``, a
+    fraction of the gene's range: the density (1 - |δ|)^eta on [-1, 1] has variance
+    2 / ((eta + 2)(eta + 3)). Lets one step schedule drive either mutation."""
+    sigma = float(np.clip(sigma, 1e-4, 0.4))
+    return max(0.5 * (np.sqrt(1.0 + 8.0 / sigma ** 2) - 5.0), 0.0)
+
+
+def scheduled(ops: Operators, sigma: float) -> Operators:
+    """``ops`` with its mutation step set to ``sigma`` (a fraction of each gene's range): the Gaussian's
+    sigma, or the polynomial index of the same spread (:func:`polynomial_index`)."""
+    if ops.mutation == "polynomial":
+        return replace(ops, eta_mutation=polynomial_index(sigma))
+    return replace(ops, mutation_sigma=sigma)
+
+
 def reproduce(X: np.ndarray, keys: np.ndarray, n_offspring: int, low: np.ndarray, high: np.ndarray,
               ops: Operators, rng: np.random.Generator) -> np.ndarray:
-    """Tournament on ``keys`` (smaller is better), crossover and mutation -> (n_offspring, d)."""
+    """Tournament on ``keys`` (smaller wins), crossover and mutation as ``ops`` says -> (n_offspring, d)."""
     n_pairs = (n_offspring + 1) // 2
     parents = tournament(keys, 2 * n_pairs, rng, ops.tournament_size)
     A, B = X[parents[:n_pairs]], X[parents[n_pairs:]]
-    c1, c2 = two_point_crossover(A, B, ops.crossover_prob, rng)
+    if ops.crossover == "sbx":
+        c1, c2 = sbx_crossover(A, B, low, high, ops.crossover_prob, ops.eta_crossover, ops.sbx_gene_prob, rng)
+    else:
+        c1, c2 = two_point_crossover(A, B, ops.crossover_prob, rng)
     children = np.vstack([c1, c2])[:n_offspring]
     d = X.shape[1]
     p_m = 1.0 / d if ops.mutation_prob is None else ops.mutation_prob
+    if ops.mutation == "polynomial":
+        return polynomial_mutation(children, low, high, p_m, ops.eta_mutation, rng)
     return gaussian_mutation(children, low, high, p_m, ops.mutation_sigma, rng)
 
 
@@ -172,16 +272,16 @@ def ga_from_population(X, F, low, high, *, generation: int = 0, n_evals: int = 0
 def first_occurrence(X: np.ndarray) -> np.ndarray:
     """True for the first copy of every distinct row of X, False for exact duplicates. (n, d) -> (n,) bool.
 
-    Survival ranks clones after every distinct chromosome so that they never crowd the others out.
+    Survival ranks clones after every distinct chromosome so that they never crowd the others out. Rows
+    compare by their exact bit patterns (as np.unique(X, axis=0) compares them), sorted as byte strings.
     """
     X = np.ascontiguousarray(X)
-    seen: set[bytes] = set()
     is_first = np.zeros(len(X), dtype=bool)
-    for i, row in enumerate(X):
-        key = row.tobytes()  # exact bit patterns, as np.unique(X, axis=0) compares them
-        if key not in seen:
-            seen.add(key)
-            is_first[i] = True
+    if len(X) == 0:
+        return is_first
+    rows = X.view(np.dtype((np.void, X.dtype.itemsize * X.shape[1]))).ravel()
+    _, first = np.unique(rows, return_index=True)
+    is_first[first] = True
     return is_first
 
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -25,6 +25,7 @@ from ..geometry import Camera
 from . import ga
 from .coarse import STEREO_KEEP_YAWS, coarse_candidates
 from .objective import KernelTables, evaluate
+from .plausible import rank_start
 
 # Default pose ranges of the generic search (radians; scale relative to the model's life size).
 PITCH_RANGE = np.radians(25.0)
@@ -76,12 +77,14 @@ class SearchBox:
 class Start:
     """A fit's start: box, the search box; seed, the first population (pop, d) or the chromosomes (k, d)
     or (d,) it spreads from by ``seed_sigma`` (d,) (None: a tenth of each gene's range, see
-    :func:`ga.initial_population`); warps: the warps the start spent."""
+    :func:`ga.initial_population`); warps: the warps the start spent; half_width: (d,) the box's
+    half-widths around the start's chromosome, for a start that can be moved (None: it cannot)."""
 
     box: SearchBox
     seed: np.ndarray
     seed_sigma: np.ndarray | None = None
     warps: int = 0
+    half_width: np.ndarray | None = None
 
 
 @lru_cache(maxsize=1)
@@ -254,8 +257,9 @@ def coarse_start(model, tables: KernelTables, images: Sequence[np.ndarray], came
             i = int(np.argmin(f))
             if f[i] < best_f:
                 best_f, x0 = float(f[i]), X[i]
-    box = whole.around(x0, np.concatenate([C_SIGMAS * c_std, COARSE_BOX]))
-    return Start(box=box, seed=np.clip(x0, box.low, box.high), seed_sigma=sigma, warps=warps)
+    half = np.concatenate([C_SIGMAS * c_std, COARSE_BOX])
+    box = whole.around(x0, half)
+    return Start(box=box, seed=np.clip(x0, box.low, box.high), seed_sigma=sigma, warps=warps, half_width=half)
 
 
 def landmarks_start(model, landmarks, cameras: Sequence[Camera], *, c_sigmas: float,
@@ -285,9 +289,32 @@ def landmarks_start(model, landmarks, cameras: Sequence[Camera], *, c_sigmas: fl
         ev = evaluate(search_tables, X, search_images, list(cameras), min_visible, kernel, detrend)
         warps = ev.warps
         x0 = X[int(np.argmin(ev.F.sum(axis=1)))]
-    box = whole.around(x0, np.concatenate([C_SIGMAS * c_std, LANDMARK_BOX]))
+    half = np.concatenate([C_SIGMAS * c_std, LANDMARK_BOX])
+    box = whole.around(x0, half)
     sigma = np.concatenate([c_sigmas * c_std, LANDMARK_SEED])
-    return Start(box=box, seed=np.clip(x0, box.low, box.high), seed_sigma=sigma, warps=warps)
+    return Start(box=box, seed=np.clip(x0, box.low, box.high), seed_sigma=sigma, warps=warps, half_width=half)
+
+
+def checked_start(model, begin: Start, images, cameras: Sequence[Camera], rng: np.random.Generator, *,
+                  search_tables: KernelTables, min_visible: float, kernel: str, detrend: bool,
+                  n_probe: int = 12) -> tuple[Start, str]:
+    """A movable start (``begin.half_width`` set) ranked against its mirror flip and turned-back
+    re-posings (:func:`plausible.rank_start` on the search objective, ``images`` as
+    :func:`objective.evaluate` takes them); the box is moved around the winner. Returns the start and the
+    winner's reason ("" when the given start stood); the probes' warps are added to the start's."""
+    if begin.half_width is None:
+        return begin, ""
+    x0 = np.atleast_2d(begin.seed)[0]
+    depth = x0.size == search_tables.n_params + 7
+    whole = search_box(model, cameras, None, use_detector=False, depth=depth)
+    sigma = begin.seed_sigma if begin.seed_sigma is not None else 0.1 * (whole.high - whole.low)
+    ranked = rank_start(search_tables, x0, sigma, images, cameras, rng, low=whole.low, high=whole.high,
+                        n_probe=n_probe, min_visible=min_visible, kernel=kernel, detrend=detrend)
+    if not ranked.reason:
+        return replace(begin, warps=begin.warps + ranked.warps), ""
+    box = whole.around(ranked.x, begin.half_width)
+    return replace(begin, box=box, seed=np.clip(ranked.x, box.low, box.high),
+                   warps=begin.warps + ranked.warps), ranked.reason
 
 
 def prior_start(prior_x: np.ndarray, box: SearchBox, seed_sigma=None) -> Start:

@@ -1,0 +1,102 @@
+"""``facecast bench fit`` as a matrix: one cell per combination, cells cached and resumed, the worst cell,
+the failure log, and the same seed giving the same figures."""
+
+import json
+
+import pytest
+
+from bench.fit import FitBenchOptions, FitMatrix, failure_cause, run_matrix, worst_cell
+from facecast.cli import main
+
+# The smallest studio configuration the benchmark runs on: each cell renders a few frames, so the runs
+# that fit cells are marked long; the pure parts run by default.
+TINY = dict(identities=1, frames=2, learning_identities=2, expressions=1, budget=200, tracking=False)
+TIMINGS = ("ms_per_frame_median",)
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    return tmp_path_factory.mktemp("bench-fit")
+
+
+def _figures(cell):
+    """A cell's figures without its timings."""
+    out = {k: cell[k] for k in ("settings", "failures", "goals")}
+    for key in ("moaam", "soaam"):
+        out[key] = {k: v for k, v in cell[key].items() if k not in TIMINGS}
+    return out
+
+
+def test_matrix_cells_are_every_combination_in_order():
+    base = FitBenchOptions(identities=4, budget=999)
+    matrix = FitMatrix(seeds=(0, 2), rig_angles=(20.0, 30.0, 40.0), noises=(0.0, 4.0),
+                       backgrounds=("plain", "cluttered"))
+    cells = matrix.cells(base)
+    assert len(cells) == 2 * 3 * 2 * 2
+    assert len({(c.seed, c.rig_angle, c.noise, c.background) for c in cells}) == len(cells)
+    assert all(c.identities == 4 and c.budget == 999 for c in cells)
+    assert (cells[0].seed, cells[0].rig_angle, cells[0].noise, cells[0].background) == (0, 20.0, 0.0, "plain")
+    assert FitMatrix.single(base).cells(base) == [base]
+    assert FitBenchOptions().identities >= 3  # the default: at least three test identities per cell
+
+
+@pytest.mark.long
+def test_matrix_has_a_cell_per_combination_resumes_and_repeats(work, tmp_path):
+    o = FitBenchOptions(work=str(work), out=str(tmp_path / "a"), **TINY)
+    matrix = FitMatrix(seeds=(0,), rig_angles=(25.0,), noises=(0.0, 6.0), backgrounds=("plain", "gradient"))
+    first = run_matrix(o, matrix)
+    cells = first["matrix"]
+    assert len(cells) == 4
+    combos = {(c["settings"]["noise"], c["settings"]["background"]) for c in cells}
+    assert combos == {(0.0, "plain"), (0.0, "gradient"), (6.0, "plain"), (6.0, "gradient")}
+    assert not any(c["cached"] for c in cells)
+    for c in cells:
+        assert c["moaam"]["frames"] == 2 and c["soaam"]["frames"] == 2
+        assert set(c["goals"]) == {"gte_mean_le_0.1", "gte_max_le_0.2", "moaam_ge_soaam_outer_bins", "all"}
+        assert c["failure_summary"]["n"] == len(c["failures"])
+        assert sum(c["failure_summary"]["by_cause"].values()) == len(c["failures"])
+        for f in c["failures"]:
+            assert f["gte_mean"] > 0.1 and f["cause"] and f["stage"] in ("start", "switch", "search")
+        assert (tmp_path / "a" / c["files"]["worst_strip"].split("/")[-1]).is_file()
+    # today's single-cell keys are the first cell's
+    assert first["moaam"] == cells[0]["moaam"] and first["soaam"] == cells[0]["soaam"]
+    assert first["worst"]["moaam"]["gte_mean_le_0.1"] == min(c["moaam"]["gte_mean_le_0.1"] for c in cells)
+    # the cells are cached: a second run reads them all back, with the same figures
+    again = run_matrix(o, matrix)
+    assert all(c["cached"] for c in again["matrix"])
+    assert [_figures(c) for c in again["matrix"]] == [_figures(c) for c in cells]
+    # the same seed fitted afresh gives the same figures (cells do not depend on the cache or each other)
+    fresh = run_matrix(FitBenchOptions(work=str(work), out=str(tmp_path / "b"), fresh=True, **TINY),
+                       FitMatrix(seeds=(0,), rig_angles=(25.0,), noises=(6.0,), backgrounds=("gradient",)))
+    assert not fresh["matrix"][0]["cached"]
+    assert _figures(fresh["matrix"][0]) == _figures(cells[3])
+
+
+@pytest.mark.long
+def test_the_command_takes_comma_lists(work, tmp_path):
+    out = tmp_path / "fit.json"
+    code = main(["bench", "fit", "--work", str(work), "--json", str(out), "--identities", "1",
+                 "--frames", "2", "--learning-identities", "2", "--expressions", "1", "--budget", "200",
+                 "--no-tracking", "--noise", "0,6", "--background", "plain"])
+    assert code == 0
+    result = json.loads(out.read_text())
+    assert [c["settings"]["noise"] for c in result["matrix"]] == [0.0, 6.0]
+    assert "worst" in result and "gte_mean_le_0.1" in result["moaam"]
+
+
+def test_the_command_refuses_a_bad_list(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "fit", "--noise", "0,x"])
+    assert exc.value.code == 2
+    assert "comma list" in capsys.readouterr().err
+
+
+def test_worst_cell_and_failure_causes():
+    cells = [{"moaam": {"gte_mean_le_0.1": a, "gte_max_le_0.2": b}, "name": n}
+             for a, b, n in ((0.9, 0.9, "a"), (0.6, 0.8, "b"), (0.6, 0.7, "c"), (1.0, 1.0, "d"))]
+    assert worst_cell(cells)["name"] == "c"
+    assert failure_cause(-70.0, 85.0, 0.0, 0.0) == "mirror"
+    assert failure_cause(50.0, 72.0, 0.0, 0.0) == "over-turned"
+    assert failure_cause(70.0, 40.0, 0.0, 0.0) == "under-turned"
+    assert failure_cause(30.0, 32.0, 20.0, 0.0) == "pitch-roll"
+    assert failure_cause(30.0, 32.0, 2.0, 1.0) == "position-scale"
