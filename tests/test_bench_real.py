@@ -68,6 +68,11 @@ def test_run_real_reports_each_image_and_writes_the_pictures(photos_dir, tmp_pat
     assert set(dlib["images"]) == {"mirrored", "takeo"}
     for figures in dlib["images"].values():
         assert figures["faces"] == 1 and 0.0 < figures["nme"] < 0.05
+        # the regions partition the 68 points: their point-weighted mean is the NME
+        counts = {"jaw": 17, "brows": 10, "nose": 9, "eyes": 12, "mouth": 20}
+        regions = figures["regions"]
+        assert set(regions) == set(counts)
+        assert sum(counts[k] * v for k, v in regions.items()) / 68 == pytest.approx(figures["nme"])
     assert dlib["failures"] == 0 and result["best"] == "dlib"
     assert dlib["nme_worst"] == max(v["nme"] for v in dlib["images"].values())
     strip = cv2.imread(result["strip_png"])
@@ -84,3 +89,22 @@ def test_run_real_clear_errors(tmp_path):
         load_photos(tmp_path)
     with pytest.raises(UsageError, match="unknown backend"):
         run_real(RealBenchOptions(data=str(tmp_path), backends=("opencv",)))
+
+
+def test_unannotated_photographs_hit_rate_and_agreement(photos_dir, tmp_path):
+    """Photographs without truth: both backends find takeo, agree within a few percent; a blank image
+    is a miss for both and has no agreement; the agreement of a face with itself is 0."""
+    from bench.real import agreement, run_unannotated
+
+    shutil.copy(photos_dir / "takeo.ppm", tmp_path / "takeo.ppm")
+    cv2.imwrite(str(tmp_path / "blank.png"), np.full((120, 160, 3), 128, np.uint8))
+    result = run_unannotated(tmp_path, ("dlib", "mediapipe"))
+    assert result["hit_rate"] == {"dlib": 0.5, "mediapipe": 0.5}
+    takeo, blank = result["images"]["takeo.ppm"], result["images"]["blank.png"]
+    assert takeo["faces"] == {"dlib": 1, "mediapipe": 1} and blank["faces"] == {"dlib": 0, "mediapipe": 0}
+    assert takeo["agreement"]["backends"] == ["dlib", "mediapipe"] and "agreement" not in blank
+    assert 0.0 < result["agreement_median"] == result["agreement_worst"] < 0.1
+    truth = read_pts(photos_dir / "takeo.pts")
+    assert agreement(truth, truth) == 0.0 and agreement(truth, truth + [10.0, 0.0]) > 0.1
+    with pytest.raises(DataError, match="no images"):
+        run_unannotated(tmp_path / "nowhere", ("dlib",))

@@ -147,6 +147,19 @@ def test_two_faces_largest_and_nearest(dlib_localiser, two_faces):
     assert len(near) == 1 and metrics.nme(near[0].points, small) < 0.08
 
 
+def test_faint_boxes_only_when_no_confident_one():
+    """A faint box (below the detector's operating point) bigger than a confident face is dropped, so
+    "largest" takes the face; alone, a faint box is kept; with ``confident=None`` every box is kept."""
+    from facecast.locate.backend_dlib import keep_confident
+
+    face = Face(np.array([20.0, 20, 120, 120]), np.zeros((68, 2)), 1.5, "dlib")
+    patch = Face(np.array([200.0, 200, 330, 330]), np.zeros((68, 2)), -0.05, "dlib")
+    assert choose_faces(keep_confident([patch, face], 0.0), "largest") == [face]
+    assert choose_faces([patch, face], "largest") == [patch]
+    assert keep_confident([patch], 0.0) == [patch]
+    assert keep_confident([face, patch], None) == [face, patch]
+
+
 def test_no_face_is_a_clear_error(dlib_localiser):
     blank = np.random.default_rng(0).integers(100, 110, (240, 320), dtype=np.uint8)
     with pytest.raises(NoFaceError, match="no face found"):

@@ -95,3 +95,24 @@ def test_chromosome_and_bad_input(model, rig):
         multiview_start(model, [lms[0][:60], None, None], rig.cameras)
     with pytest.raises(DataError, match="3 cameras"):
         multiview_start(model, [lms[0]], rig.cameras)
+
+
+def test_slanted_views_relative_yaw_and_refit(model, rig):
+    """relative_yaws: 0 for a camera the face looks at, the rig's angle for its neighbours (opposite
+    signs); with the slant refit on, a known pose is still recovered from all three cameras."""
+    from dataclasses import replace as dc_replace
+
+    from facecast.locate.multiview import MultiViewSettings, relative_yaws
+
+    lms, C, P, tz, world = _truth(model, rig, 50.0, seed=7)
+    centre = np.array([[np.linalg.norm(c.center[:2]) for c in rig.cameras]]).argmin()
+    front = P.copy()
+    front[:3] = 0.0
+    yaws = relative_yaws(front, tz, rig.cameras)
+    assert abs(yaws[centre]) < 2.0  # the face sits a little off the centre camera's axis
+    others = np.delete(yaws, centre)
+    assert np.allclose(np.abs(others), 25.0, atol=3.0) and others[0] * others[1] < 0
+    assert abs(abs(relative_yaws(P, tz, rig.cameras)[centre]) - 50.0) < 3.0
+    r = multiview_start(model, list(lms), rig.cameras, dc_replace(MultiViewSettings(), slant_gain=1.0))
+    _check_pose(model, r, P, tz, world)
+    assert r.cameras_used == (0, 1, 2)

@@ -3,9 +3,14 @@ file ``shape_predictor_68_face_landmarks.dat`` comes from the ``face-recognition
 
 Detection runs at two pyramid levels (the image as it is and upsampled once, after shrinking images
 whose longer side exceeds ``max_side``) with a lowered threshold, and overlapping boxes are merged
-(:func:`base.suppress`). The predictor runs on the full-resolution image; with ``flip`` it also runs
-on the mirrored image and the two 68-point sets are averaged, which halves the predictor's
-left/right bias.
+(:func:`base.suppress`). The faint boxes that the lowered threshold adds (score below ``confident``,
+the detector's own operating point) are kept only when no box reaches it: on scikit-image's
+``astronaut`` photograph they are two mission patches, the larger of them larger than the face, so
+``choose="largest"`` took a patch; a faint face alone in its picture (scikit-image's ``camera``, a
+face half hidden by a camera, scores -0.1) is still found.
+
+The predictor runs on the full-resolution image; with ``flip`` it also runs on the mirrored image and
+the two 68-point sets are averaged, which halves the predictor's left/right bias.
 """
 
 from __future__ import annotations
@@ -37,11 +42,14 @@ MIRROR_68 = np.array(
 class DlibSettings:
     """max_side: images are shrunk to this longer side for detection (pixels); upsample: the
     pyramid levels searched (0: as is, 1: upsampled once); threshold: the detector's score offset
-    (below 0 finds fainter faces); flip: average the predictor over the image and its mirror."""
+    (below 0 finds fainter faces); confident: boxes scoring below this are dropped when any box reaches
+    it (None: keep every box down to ``threshold``); flip: average the predictor over the image and its
+    mirror."""
 
     max_side: int = 1280
     upsample: tuple[int, ...] = (0, 1)
     threshold: float = -0.3
+    confident: float | None = 0.0
     flip: bool = True
 
 
@@ -57,6 +65,13 @@ def predictor_path() -> Path:
     if not path.is_file():
         raise BackendMissingError(f"{path} is missing; reinstall face-recognition-models")
     return path
+
+
+def keep_confident(faces: list[Face], confident: float | None) -> list[Face]:
+    """The faces scoring at least ``confident`` when there is one, else all of them (None: all)."""
+    if confident is None or not any(f.score >= confident for f in faces):
+        return list(faces)
+    return [f for f in faces if f.score >= confident]
 
 
 class DlibLocaliser:
@@ -103,7 +118,7 @@ class DlibLocaliser:
             for r, score in zip(rects, scores, strict=True):
                 box = np.array([r.left(), r.top(), r.right(), r.bottom()], dtype=np.float64) / scale
                 found.append(Face(box, np.zeros((68, 2)), float(score), self.name))
-        return [(f.box, f.score) for f in suppress(found)]
+        return [(f.box, f.score) for f in keep_confident(suppress(found), s.confident)]
 
     def locate(self, image: np.ndarray) -> list[Face]:
         rgb = as_rgb(image)

@@ -14,6 +14,14 @@ prior and landmark noise, the C that minimises this is the most probable appeara
 evidence: its shape part follows the landmarks, its texture part is the texture that goes with such a
 shape on average (the appearance PCA couples them).
 
+Views at a slant: a landmarker's points grow less reliable as the face turns away from its camera
+(where the studio sweep's two-camera start went wrong, MediaPipe's error in the camera seeing the
+face at 50-70 degrees was three to six times that in the other camera). With two or more cameras the
+fit can therefore be repeated once with each camera's landmark noise scaled by
+``1 + slant_gain·max(0, |yaw_c| - slant_from_deg) / 30°``, yaw_c the face's yaw relative to camera c
+in the first fit, so that the camera that sees the face more frontally leads (off by default:
+``slant_gain`` 0).
+
 Robustness: a camera given None (or non-finite points) is left out. After the joint fit each camera's
 RMS reprojection error relative to its box diagonal is checked; while one exceeds ``max_error`` and
 two or more cameras remain, each camera in turn is left out, the cameras refitted, and the subset
@@ -44,7 +52,10 @@ class MultiViewSettings:
     soft-L1 loss turns linear beyond this many σ; scale_sigma, depth_sigma: the priors on log(s) (about
     life size) and on tz (metres about the pivot model's depth) that a single camera needs; max_error: a
     camera whose RMS reprojection error exceeds this fraction of its box diagonal is an outlier;
-    yaws_deg: the yaws the pose search starts from; max_nfev: evaluations per least-squares run."""
+    yaws_deg: the yaws the pose search starts from; max_nfev: evaluations per least-squares run;
+    slant_from_deg, slant_gain: a camera seeing the face turned more than slant_from_deg from it has
+    its landmark noise multiplied by 1 + slant_gain per further 30 degrees, in a second fit (two or
+    more cameras; slant_gain 0: one fit)."""
 
     noise: float = 0.02
     jaw_weight: float = 0.5
@@ -56,6 +67,13 @@ class MultiViewSettings:
     max_error: float = 0.05
     yaws_deg: tuple[float, ...] = (-70.0, -35.0, 0.0, 35.0, 70.0)
     max_nfev: int = 200
+    # Off by default: with slant_gain 1 (the first value tried) the start alone put 98.4 % of the studio
+    # sweep's two-camera starts (seeds 0-4, rig angles 25 and 40 degrees, MediaPipe landmarks) within
+    # GTE 0.1 against 96.8 % with one fit (98.0 % against 96.6 % on seeds 2-4 alone), but through the
+    # MOAAM search it moved seeds 2-4 only from 94.3 % to 94.7 % of frames (median GTE 0.033 -> 0.030),
+    # which is too little to change the enrolment and tracking starts without measuring them too.
+    slant_from_deg: float = 30.0
+    slant_gain: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -209,6 +227,27 @@ def _initial_position(views: list[_View], mean_shape: np.ndarray) -> np.ndarray:
     return centres[0] + rays[0] * depth / max(float(rays[0] @ view.camera.forward), 1e-3)
 
 
+def relative_yaws(P: np.ndarray, tz: float, cameras: Sequence[Camera]) -> np.ndarray:
+    """(n_cam,) degrees: the yaw at which each camera sees a face of pose P (6,) and depth tz, 0 when
+    the face looks straight at it (the face's forward axis is the model's +z)."""
+    R = euler_to_matrix(P[0], P[1], P[2])
+    centre = np.array([P[3], P[4], tz], dtype=np.float64)
+    out = []
+    for cam in cameras:
+        d = R.T @ (np.asarray(cam.center, dtype=np.float64) - centre)
+        out.append(np.degrees(np.arctan2(d[0], d[2])))
+    return np.asarray(out)
+
+
+def _slanted(views: list[_View], yaws: np.ndarray, settings: MultiViewSettings) -> list[_View]:
+    """The views with each camera's landmark noise scaled by how far the face is turned from it."""
+    out = []
+    for view in views:
+        excess = max(0.0, abs(float(yaws[view.index])) - settings.slant_from_deg) / 30.0
+        out.append(replace(view, scale=view.scale * (1.0 + settings.slant_gain * excess)))
+    return out
+
+
 def _fit_subset(problem: _Problem, settings: MultiViewSettings) -> tuple[np.ndarray, float]:
     """Least squares from each starting yaw on the pose alone (mean shape), then the best with C too.
     Returns (v (7 + n_C,), prior cost)."""
@@ -284,6 +323,10 @@ def multiview_start(model, landmarks: Sequence[np.ndarray | None], cameras: Sequ
         others.append(best)
         others.extend(cands[1:])
         best = cands[0]
+    if settings.slant_gain > 0 and len(best.cameras_used) >= 2:
+        used = [v for v in views if v.index in best.cameras_used]
+        refit = fit(_slanted(used, relative_yaws(best.P, best.tz, cameras), settings))
+        best = replace(refit, dropped=best.dropped)
     if others:
         best = replace(best, alternatives=tuple(replace(o, alternatives=()) for o in others))
     return best
