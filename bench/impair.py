@@ -182,8 +182,9 @@ def _wait(conn, timeout: float, what: str):
 
 
 def run_impair(levels: tuple[Impairment, ...], seconds: float, rate: float, render_fps: float,
-               size: tuple[int, int], seed: int, delay: float | None = None) -> dict:
-    """Run every level in turn; ``delay``: the playout delay (s), None for the renderer's default."""
+               size: tuple[int, int], seed: int, delay: float | str | None = None) -> dict:
+    """Run every level in turn; ``delay``: the playout delay (s), "auto" for the adaptive one,
+    None for the renderer's default."""
     from services.renderer.draw import AvatarDrawer
     from services.renderer.service import RendererConfig, RendererService
     from services.router import RouterThread
@@ -198,7 +199,10 @@ def run_impair(levels: tuple[Impairment, ...], seconds: float, rate: float, rend
                                                    seconds, seed, child_conn), daemon=True)
     child.start()
     config = RendererConfig(session=f"{SESSION_PREFIX}0")
-    if delay is not None:
+    if delay == "auto":
+        config = RendererConfig(session=config.session,
+                                playout=replace(config.playout, delay=0.02, adaptive=True))
+    elif delay is not None:
         config = RendererConfig(session=config.session, playout=replace(config.playout, delay=delay))
     results = {"rate_hz": rate, "render_fps": render_fps, "seconds_per_level": seconds,
                "renderer_size": list(size), "playout": asdict(config.playout), "levels": {}}
@@ -221,12 +225,13 @@ def run_impair(levels: tuple[Impairment, ...], seconds: float, rate: float, rend
                         time.sleep(0.02)
                     conn.send("go")
                     went = time.monotonic()
-                    states, staleness, done = [], [], None
+                    states, staleness, delays, done = [], [], [], None
                     next_tick = time.monotonic()
                     while done is None:
                         for d in service.step():
                             states.append(d.state)
                             staleness.append(d.drawn_at - d.capture_time)
+                            delays.append(d.delay)
                         if conn.poll():
                             done = conn.recv()
                         next_tick += period
@@ -241,13 +246,17 @@ def run_impair(levels: tuple[Impairment, ...], seconds: float, rate: float, rend
                     service.close()
                 figures = summarize(states, staleness, stats["playout"], done[2])
                 figures["draw_fps"] = len(states) / ran if ran > 0 else 0.0
+                # the delay the last half of the level played at (the first half adapts)
+                figures["playout_delay_ms"] = (1000.0 * float(np.median(delays[len(delays) // 2:]))
+                                               if delays else None)
                 figures["impairment"] = asdict(level)
                 figures["renderer_rejected"] = stats["rejected"]
                 results["levels"][level.name] = figures
                 print(f"{level.name}: staleness p50 {figures['staleness_ms']['p50']:.0f} ms, "
                       f"p99 {figures['staleness_ms']['p99']:.0f} ms, extrapolated "
                       f"{100 * figures['extrapolated_share']:.1f} %, stale "
-                      f"{100 * figures['state_share']['stale']:.1f} %", flush=True)
+                      f"{100 * figures['state_share']['stale']:.1f} %, playout delay "
+                      f"{figures['playout_delay_ms'] or 0:.0f} ms", flush=True)
         conn.send("bye")
     finally:
         child.join(15)
@@ -264,8 +273,9 @@ def impair(parser):
     parser.add_argument("--render-fps", type=float, default=60.0,
                         help="renderer draw rate (not a multiple of --rate: a locked phase hides "
                              "or exaggerates extrapolation)")
-    parser.add_argument("--delay", type=float, default=None,
-                        help="playout delay in seconds (default: the renderer's)")
+    parser.add_argument("--delay", default=None,
+                        help="playout delay in seconds, or auto for the adaptive delay "
+                             "(default: the renderer's)")
     parser.add_argument("--size", default="800x600", help="avatar image size WxH")
     parser.add_argument("--levels", default=None,
                         help="comma-separated level names (default: all: "
@@ -276,15 +286,21 @@ def impair(parser):
         size = parse_size(args.size)
         if args.seconds <= 0 or args.rate <= 0 or args.render_fps <= 0:
             raise UsageError("--seconds, --rate and --render-fps must be positive")
-        if args.delay is not None and args.delay < 0:
-            raise UsageError("--delay must be >= 0 seconds")
+        delay = args.delay
+        if delay is not None and delay != "auto":
+            try:
+                delay = float(delay)
+            except ValueError:
+                raise UsageError(f"--delay takes seconds or auto, got {delay!r}") from None
+            if delay < 0:
+                raise UsageError("--delay must be >= 0 seconds")
         by_name = {level.name: level for level in LEVELS}
         names = args.levels.split(",") if args.levels else list(by_name)
         unknown = [n for n in names if n not in by_name]
         if unknown:
             raise UsageError(f"unknown level(s) {unknown}; choose from {list(by_name)}")
         results = run_impair(tuple(by_name[n] for n in names), args.seconds, args.rate,
-                             args.render_fps, size, args.seed, args.delay)
+                             args.render_fps, size, args.seed, delay)
         results["n_appearance"] = N_APPEARANCE
         emit(results, args.json)
         return 0

@@ -1,9 +1,10 @@
-"""`facecast bench stream`: bytes per frame, capture -> rendered latency and sustained fps for K
-players through one router on loopback.
+"""`facecast bench stream`: bytes per frame, capture -> drawn latency, fps and delivered frames
+per player for K players through one router, or two routers in a chain, on loopback.
 
 Players run in a separate process (as on separate machines), each with its own zenoh session,
-liveliness token and profile queryable, publishing Frames at the camera rate. One renderer
-process-side service draws every player's avatar. Fitting is not part of this measurement
+liveliness token and profile queryable, publishing Frames at the camera rate. The renderer runs
+its real loop (`facecast renderer`'s run_renderer: drawing as frames come due, the adaptive
+playout delay, one pass per step into a grid of tiles). Fitting is not part of this measurement
 (`facecast bench fit` measures it); the players replay seeded appearance vectors.
 """
 
@@ -31,7 +32,8 @@ N_APPEARANCE = 24
 @dataclass(frozen=True, eq=False)
 class StudioAvatar:
     """A studio avatar driven directly by its action units (C_A = AU weights): a linear vertex
-    map exact for the avatar's blendshape rig, enough to exercise the renderer's drawing path."""
+    map exact for the avatar's blendshape rig, enough to exercise the renderer's drawing path.
+    Its mesh is linear in C_A everywhere (no clipping), as an enrolled avatar's is."""
 
     name: str
     vertex_map: object
@@ -42,7 +44,7 @@ class StudioAvatar:
     def mesh(self, c_avatar):
         from facecast.mesh import Mesh
 
-        v = self.vertex_map.vertices(np.clip(c_avatar, 0.0, 1.0))
+        v = self.vertex_map.vertices(c_avatar)
         return Mesh(vertices=v, faces=self.faces, uv=self.uv, texture=self.texture)
 
 
@@ -111,7 +113,9 @@ def _players_main(endpoint: str, session: str, k: int, n_aus: int, rate: float, 
 
 @dataclass
 class World:
-    """A router thread and a child process of players, as started by :func:`start_world`."""
+    """Router threads and a child process of players, as started by :func:`start_world`.
+    ``endpoint``: where renderers connect (the last router of the chain); the players are on
+    the first."""
 
     endpoint: str
     avatar: StudioAvatar
@@ -119,21 +123,25 @@ class World:
     child: object
     go: object
     sent: object
+    routers: tuple = ()
 
 
-def start_world(k: int, rate: float, seconds: float, seed: int) -> World:
-    """Start a router on a free loopback port and k players (waiting for ``world.go``)."""
+def start_world(k: int, rate: float, seconds: float, seed: int, routers: int = 1) -> World:
+    """Start ``routers`` routers on free loopback ports, each joined to the one before, and k
+    players on the first (waiting for ``world.go``)."""
     from services.router import RouterThread
 
-    router = RouterThread.on_loopback()
-    endpoint = router.endpoint
+    chain = [RouterThread.on_loopback()]
+    for _ in range(routers - 1):
+        chain.append(RouterThread.on_loopback(connect=[chain[-1].endpoint]))
     avatar = studio_avatar()
     ctx = mp.get_context("spawn")
     ready, go, sent = ctx.Event(), ctx.Event(), ctx.Value("l", 0)
-    child = ctx.Process(target=_players_main, args=(endpoint, "bench", k, avatar.vertex_map.n_params,
-                                                    rate, seconds, ready, go, seed, sent), daemon=True)
+    child = ctx.Process(target=_players_main, args=(chain[0].endpoint, "bench", k,
+                                                    avatar.vertex_map.n_params, rate, seconds, ready,
+                                                    go, seed, sent), daemon=True)
     child.start()
-    world = World(endpoint, avatar, router, child, go, sent)
+    world = World(chain[-1].endpoint, avatar, chain[0], child, go, sent, tuple(chain))
     if not ready.wait(60):
         stop_world(world)
         raise UsageError("the benchmark's players did not start")
@@ -144,24 +152,33 @@ def stop_world(world: World) -> None:
     world.child.join(30)
     if world.child.is_alive():
         world.child.kill()
-    world.router.close(10)
+    for router in reversed(world.routers or (world.router,)):
+        router.close(10)
 
 
-def renderer_service(world: World, size: tuple[int, int]):
-    """A context manager yielding a RendererService on its own session in ``world``."""
+def renderer_service(world: World, size: tuple[int, int], playout=None, keep_newest=None):
+    """A context manager yielding a RendererService on its own session in ``world``, drawing
+    into tiles of ``size``; ``playout``: its PlayoutConfig (default: no delay); keep_newest: as
+    RendererConfig's."""
     import contextlib
 
-    from services.renderer.draw import AvatarDrawer
+    from services.renderer.grid import GridDrawer
     from services.renderer.playout import PlayoutConfig
     from services.renderer.service import RendererConfig, RendererService
     from services.zenoh_bus import ZenohBus, zenoh_config
+
+    if playout is None:
+        playout = PlayoutConfig(delay=0.0, max_extrapolation=0.1)
 
     @contextlib.contextmanager
     def cm():
         conf = zenoh_config(connect=[world.endpoint], mode="client", connect_timeout=10.0)
         with ZenohBus.open(conf) as bus:
-            service = RendererService(bus, RendererConfig(session="bench", playout=PlayoutConfig(
-                delay=0.0, max_extrapolation=0.1)), {"cartoon": world.avatar}, AvatarDrawer(*size))
+            drawer = GridDrawer(*size)
+            drawer.warm(world.avatar)
+            service = RendererService(bus, RendererConfig(session="bench", playout=playout,
+                                                          keep_newest=keep_newest),
+                                      {"cartoon": world.avatar}, drawer)
             try:
                 yield service
             finally:
@@ -179,61 +196,110 @@ def frame_bytes(n_aus: int) -> int:
                                   appearance=np.zeros(N_APPEARANCE), fit_error=0.5), profile.ranges))
 
 
-def _run_players(k: int, seconds: float, rate: float, size: tuple[int, int], seed: int) -> dict:
-    world = start_world(k, rate, seconds, seed)
-    latencies, drawn_per_player = [], {}
+def _percentile(values, q):
+    return float(np.percentile(values, q)) if len(values) else None
+
+
+def _run_players(k: int, seconds: float, rate: float, size: tuple[int, int], seed: int,
+                 routers: int = 1) -> dict:
+    import threading
+
+    from services.renderer.main import RunOptions, run_renderer
+    from services.renderer.playout import PlayoutConfig
+
+    world = start_world(k, rate, seconds, seed, routers)
+    latencies: dict[str, list[float]] = {}
     first_seen: set[tuple[str, int]] = set()
+
+    def on_pass(drawn) -> None:
+        for d in drawn:
+            if (d.player, d.seq) not in first_seen:
+                first_seen.add((d.player, d.seq))
+                latencies.setdefault(d.player, []).append(d.drawn_at - d.capture_time)
+
     try:
-        with renderer_service(world, size) as service:
+        with renderer_service(world, size, PlayoutConfig(delay=0.02, adaptive=True), 3) as service:
+            deadline = time.monotonic() + 60
+            while sum(p.profile is not None for p in service.players.values()) < k:
+                if time.monotonic() > deadline:
+                    raise UsageError(f"the renderer got {len(service.players)} of {k} profiles")
+                service.step()
+                time.sleep(0.01)
             world.go.set()
-            start = time.monotonic()
-            while time.monotonic() - start < seconds + 0.5:
-                for d in service.step():
-                    drawn_per_player[d.player] = drawn_per_player.get(d.player, 0) + 1
-                    if (d.player, d.seq) not in first_seen:
-                        first_seen.add((d.player, d.seq))
-                        latencies.append(d.drawn_at - d.capture_time)
-                time.sleep(0.001)
-            stats = service.stats()
+            # the players stay 0.3 s after their last frame: their figures are taken before they go
+            stats = run_renderer(service, RunOptions(duration=seconds + 0.2), threading.Event(),
+                                 on_pass=on_pass)
     finally:
         stop_world(world)
-    lat = np.array(latencies) * 1000.0
-    fps = [n / seconds for n in drawn_per_player.values()]
-    return {"players": k, "bytes_per_frame": frame_bytes(world.avatar.vertex_map.n_params),
-            "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
-            "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
+    sent_per_player = int(world.sent.value) // k
+    per_player = {}
+    for name in sorted(latencies):
+        entry = stats["players"].get(name, {})
+        lat = np.array(latencies[name]) * 1000.0
+        per_player[name] = {
+            "fps": len(lat) / seconds, "delivered": len(lat) / max(sent_per_player, 1),
+            "latency_ms_p50": _percentile(lat, 50), "latency_ms_p99": _percentile(lat, 99),
+            "delay_ms": entry.get("delay_ms"), "jitter_ms": entry.get("jitter_ms"),
+            "late_share": entry.get("late_share")}
+    every = np.concatenate([np.array(v) for v in latencies.values()]) * 1000.0 if latencies else np.array([])
+    fps = [v["fps"] for v in per_player.values()]
+    delivered = [v["delivered"] for v in per_player.values()]
+    delays = [v["delay_ms"] for v in per_player.values() if v["delay_ms"] is not None]
+    return {"players": k, "routers": routers,
+            "bytes_per_frame": frame_bytes(world.avatar.vertex_map.n_params),
+            "latency_ms_p50": _percentile(every, 50), "latency_ms_p99": _percentile(every, 99),
             "fps_per_player_median": float(np.median(fps)) if fps else 0.0,
-            "fps_total": float(sum(fps)), "players_drawn": len(drawn_per_player),
+            "fps_per_player_min": float(np.min(fps)) if fps else 0.0,
+            "fps_total": float(sum(fps)), "players_drawn": len(latencies),
+            "delivered_median": float(np.median(delivered)) if delivered else 0.0,
+            "delivered_min": float(np.min(delivered)) if delivered else 0.0,
+            "delivered_total": len(every) / max(sent_per_player * k, 1),
+            "delay_ms_median": float(np.median(delays)) if delays else None,
+            "delay_ms_max": float(np.max(delays)) if delays else None,
             "frames_sent": int(world.sent.value), "frames_received": stats["counts"]["frames"],
-            "rejected": stats["rejected"]}
+            "inbox_dropped": stats["inbox"]["dropped"], "rejected": stats["rejected"],
+            "per_player": per_player}
 
 
-def run_stream(counts: list[int], seconds: float, rate: float, size: tuple[int, int], seed: int) -> dict:
-    """One run per player count in ``counts``, each line printed as it is done; -> the figures."""
-    results = {"renderer_size": list(size), "rate_hz": rate, "by_players": {}}
-    for k in counts:
-        results["by_players"][str(k)] = _run_players(k, seconds, rate, size, seed)
-        print(f"{k} player(s): {json.dumps(results['by_players'][str(k)])}", flush=True)
+def run_stream(counts: list[int], seconds: float, rate: float, size: tuple[int, int], seed: int,
+               routers: tuple[int, ...] = (1,)) -> dict:
+    """One run per router count and player count, each line printed as it is done; -> the
+    figures: "by_players" for the first router count, "by_routers" for all of them."""
+    results = {"tile_size": list(size), "rate_hz": rate, "seconds": seconds, "by_routers": {}}
+    for r in routers:
+        by_players = {}
+        for k in counts:
+            by_players[str(k)] = figures = _run_players(k, seconds, rate, size, seed, r)
+            brief = {key: v for key, v in figures.items() if key != "per_player"}
+            print(f"{r} router(s), {k} player(s): {json.dumps(brief)}", flush=True)
+        results["by_routers"][str(r)] = {"by_players": by_players}
+    results["by_players"] = results["by_routers"][str(routers[0])]["by_players"]
     return results
 
 
 def stream(parser):
     parser.add_argument("--json", type=Path, default=None, help="write the figures here too")
-    parser.add_argument("--players", default="1,4,16", help="player counts, comma separated")
+    parser.add_argument("--players", default="1,16,64", help="player counts, comma separated")
+    parser.add_argument("--routers", default="1", help="router counts (a chain), comma separated")
     parser.add_argument("--seconds", type=float, default=5.0, help="seconds per player count")
     parser.add_argument("--rate", type=float, default=25.0, help="frames per second per player")
-    parser.add_argument("--size", default="800x600", help="avatar image size WxH")
+    parser.add_argument("--tile", "--size", dest="tile", default="160x120",
+                        help="each player's tile size WxH")
     parser.add_argument("--seed", type=int, default=0)
 
     def run(args) -> int:
         try:
             counts = [int(x) for x in args.players.split(",")]
+            routers = tuple(int(x) for x in args.routers.split(","))
         except ValueError:
-            raise UsageError(f"--players takes counts like 1,4,16, got {args.players!r}") from None
-        size = parse_size(args.size)
-        if any(c < 1 or c > 64 for c in counts) or args.seconds <= 0 or args.rate <= 0:
-            raise UsageError("player counts must be 1..64, --seconds and --rate positive")
-        emit(run_stream(counts, args.seconds, args.rate, size, args.seed), args.json)
+            raise UsageError(f"--players and --routers take counts like 1,16,64, got "
+                             f"{args.players!r} and {args.routers!r}") from None
+        size = parse_size(args.tile)
+        if any(c < 1 or c > 256 for c in counts) or args.seconds <= 0 or args.rate <= 0:
+            raise UsageError("player counts must be 1..256, --seconds and --rate positive")
+        if any(r < 1 or r > 4 for r in routers):
+            raise UsageError("router counts must be 1..4")
+        emit(run_stream(counts, args.seconds, args.rate, size, args.seed, routers), args.json)
         return 0
 
     return run

@@ -235,8 +235,10 @@ def demo(parser: argparse.ArgumentParser):
                 while analyzer.poll() is None:
                     done = len(_read_jsonl(work / "analyzer" / "analyzer.jsonl"))
                     bar.advance(done - bar.done)
-                    if renderer.poll() is not None:
-                        raise UsageError(f"the renderer stopped early; see {work / 'renderer.log'}")
+                    # an exit 0 is the renderer's idle exit once the player left, while the
+                    # analyzer may still be writing its recording
+                    if renderer.poll() not in (None, 0):
+                        raise UsageError(f"the renderer failed; see {work / 'renderer.log'}")
                     time.sleep(0.25)
                 bar.advance(n_frames - bar.done)
             if analyzer.returncode != 0:
@@ -254,15 +256,23 @@ def demo(parser: argparse.ArgumentParser):
         drawn = _read_jsonl(work / "drawn.jsonl")
         a_stats = json.loads((work / "analyzer.json").read_text())
         first: dict[int, float] = {}
+        waited: dict[int, float] = {}  # arrival -> drawn: the renderer's share of the latency
         for d in drawn:
             first.setdefault(int(d["seq"]), d["drawn_at"] - d["capture_time"])
+            if d.get("arrived_at") is not None:
+                waited.setdefault(int(d["seq"]), d["drawn_at"] - d["arrived_at"])
         lat = np.array(list(first.values())) * 1000.0
+        wait = np.array(list(waited.values())) * 1000.0
+        delays = [1000.0 * d["delay"] for d in drawn if d.get("delay") is not None]
         n = compose(work, out / "demo.mp4", args.fps)
         summary = {
             "frames": a_stats["frames"], "fps": a_stats["fps"],
             "bytes_per_frame": a_stats["bytes_per_frame"],
             "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
             "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
+            "arrival_to_drawn_ms_p50": float(np.percentile(wait, 50)) if wait.size else None,
+            "arrival_to_drawn_ms_p99": float(np.percentile(wait, 99)) if wait.size else None,
+            "playout_delay_ms_median": float(np.median(delays)) if delays else None,
             "retarget_err_mean": retarget_error(cache, analyzed, args.avatar),
             **retarget_fidelity(cache, analyzed, args.avatar, args.fps),
             "fit_ms_median": a_stats["fit_ms_median"], "modes": a_stats["modes"],

@@ -28,9 +28,12 @@ log = logging.getLogger("facecast.router")
 DEFAULT_LISTEN = DEFAULT_ENDPOINT  # where clients connect by default
 
 
-def router_config(listen: Sequence[str] = (DEFAULT_LISTEN,), config_file: Path | None = None) -> zenoh.Config:
+def router_config(listen: Sequence[str] = (DEFAULT_LISTEN,), config_file: Path | None = None,
+                  connect: Sequence[str] = ()) -> zenoh.Config:
     """Router-mode configuration listening on ``listen``, on top of ``config_file`` if given
-    (a zenoh JSON5 configuration; its own listen endpoints are used when ``listen`` is empty)."""
+    (a zenoh JSON5 configuration; its own listen endpoints are used when ``listen`` is empty).
+    ``connect``: other routers to join (retried until they answer): a session then spans them,
+    each enforcing its own access control."""
     base = None
     if config_file is not None:
         if not Path(config_file).is_file():
@@ -42,7 +45,10 @@ def router_config(listen: Sequence[str] = (DEFAULT_LISTEN,), config_file: Path |
             raise DataError(f"cannot read router configuration {config_file}: {exc}") from None
         if not listen:
             listen = _endpoints(base.get_json("listen/endpoints"))
-    return zenoh_config(listen=list(listen) or [DEFAULT_LISTEN], mode="router", base=base)
+        if not connect:
+            connect = _endpoints(base.get_json("connect/endpoints"))
+    return zenoh_config(connect=list(connect), listen=list(listen) or [DEFAULT_LISTEN], mode="router",
+                        base=base)
 
 
 def _endpoints(configured: object) -> list[str]:
@@ -99,9 +105,9 @@ class RouterThread:
             raise self._errors[0]
 
     @classmethod
-    def on_loopback(cls, timeout: float = 30.0) -> RouterThread:
-        """A router listening on a free TCP port of 127.0.0.1."""
-        return cls(router_config([f"tcp/127.0.0.1:{free_port()}"]), timeout)
+    def on_loopback(cls, timeout: float = 30.0, connect: Sequence[str] = ()) -> RouterThread:
+        """A router listening on a free TCP port of 127.0.0.1, joined to the routers ``connect``."""
+        return cls(router_config([f"tcp/127.0.0.1:{free_port()}"], connect=connect), timeout)
 
     @property
     def endpoint(self) -> str:
@@ -131,6 +137,12 @@ def router(parser: argparse.ArgumentParser):
     parser.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                         help=f"endpoint to listen on, repeatable (default {DEFAULT_LISTEN}, "
                              "or the configuration file's)")
+    parser.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                        help="another router to join, repeatable: a session then spans both, each "
+                             "enforcing its own access control")
+    parser.add_argument("--no-multicast-scouting", action="store_true",
+                        help="accepted for the zenoh router image's flags: multicast scouting is "
+                             "always off here")
     add_secure_arguments(parser)
 
     def run(args: argparse.Namespace) -> int:
@@ -139,7 +151,7 @@ def router(parser: argparse.ArgumentParser):
                 raise UsageError("give either --secure (it writes its own configuration) or --config")
             args.config = secure_router_file(args)
         listen = args.listen if args.listen else ([] if args.config else [DEFAULT_LISTEN])
-        config = router_config(listen, args.config)
+        config = router_config(listen, args.config, connect=args.connect or ())
         stop = threading.Event()
         for signum in (signal.SIGINT, signal.SIGTERM):
             signal.signal(signum, lambda *_: stop.set())

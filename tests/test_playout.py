@@ -163,3 +163,71 @@ def test_helpers_and_config():
         PlayoutConfig(fade=0)
     with pytest.raises(ValueError):
         PlayoutConfig(capacity=1)
+
+
+# --- adaptive playout delay ------------------------------------------------------------------------
+
+ADAPTIVE = PlayoutConfig(delay=0.05, adaptive=True, delay_floor=0.002, delay_ceiling=0.25)
+
+
+def run_arrivals(buffer, jitter, start=0):
+    """Push frames start.. with transit LATENCY + jitter[i] (s); returns the delay after each."""
+    delays = []
+    for i, extra in enumerate(jitter):
+        s = start + i
+        buffer.push(frame(s), s * DT + OFFSET + LATENCY + float(extra))
+        delays.append(buffer.delay)
+    return np.array(delays)
+
+
+def test_adaptive_delay_converges_to_the_jitter_quantile():
+    """Exponential jitter of mean 10 ms: its 99 % quantile is 46 ms; the delay settles near it and
+    about 1 % of the frames that follow arrive after their time."""
+    rng = np.random.default_rng(1)
+    buffer = PlayerBuffer(ADAPTIVE)
+    jitter = rng.exponential(0.01, 3000)
+    delays = run_arrivals(buffer, jitter)
+    settled = delays[1000:]
+    assert 0.046 - 0.015 < np.median(settled) < 0.046 + 0.015, np.median(settled)
+    late_before = buffer.late, buffer.timed
+    more = rng.exponential(0.01, 2000)
+    run_arrivals(buffer, more, start=3000)
+    late = (buffer.late - late_before[0]) / (buffer.timed - late_before[1])
+    assert 0.002 <= late <= 0.03, late
+    # RFC 3550's estimate of E|D| for exponential jitter of mean m is m
+    assert buffer.jitter.jitter == pytest.approx(0.01, rel=0.35)
+
+
+def test_adaptive_delay_shrinks_to_the_floor_on_a_clean_link_and_rises_at_once():
+    rng = np.random.default_rng(2)
+    buffer = PlayerBuffer(ADAPTIVE)
+    delays = run_arrivals(buffer, rng.uniform(0, 0.0002, 400))
+    assert delays[5] == pytest.approx(0.05)  # not adapted before the warm-up
+    assert delays[-1] == pytest.approx(ADAPTIVE.delay_floor, abs=1e-4)
+    # uniform jitter over 20 ms arrives: the delay covers it within a few frames of the first
+    jumpy = rng.uniform(0, 0.02, 400)
+    delays = run_arrivals(buffer, jumpy, start=400)
+    assert delays[-1] > 0.018 and delays[-1] <= 0.02 + ADAPTIVE.margin + 1e-9
+    assert buffer.jitter.jitter == pytest.approx(0.02 / 3, rel=0.3)  # E|D| of two uniforms is J/3
+    # a huge stall never takes the delay past its ceiling
+    run_arrivals(buffer, rng.uniform(0, 2.0, 100), start=800)
+    assert buffer.delay == pytest.approx(ADAPTIVE.delay_ceiling)
+
+
+def test_fixed_delay_stays_fixed_and_next_due_follows_it():
+    buffer = PlayerBuffer(CFG)
+    run_arrivals(buffer, np.random.default_rng(3).exponential(0.01, 100))
+    assert buffer.delay == CFG.delay
+    buffer = PlayerBuffer(CFG)
+    feed(buffer, range(10))
+    now = 0.105 + OFFSET + LATENCY + CFG.delay  # render time between frames 5 and 6
+    assert buffer.next_due(now) == pytest.approx(0.12 + OFFSET + LATENCY + CFG.delay)
+    assert buffer.next_due(now + 1.0) is None  # past the newest frame: nothing becomes due
+    playout = Playout(ADAPTIVE)
+    for s in range(20):
+        playout.push("a", frame(s), s * DT + OFFSET + LATENCY)
+        playout.push("b", frame(s), s * DT + OFFSET + LATENCY + (0.1 if s == 15 else 0.0))
+    delays = playout.delays()
+    assert set(delays) == {"a", "b"} and delays["a"]["late_share"] == 0.0
+    assert delays["b"]["late_share"] > 0 and delays["b"]["delay_ms"] > delays["a"]["delay_ms"]
+    assert playout.next_due(19 * DT + OFFSET + LATENCY) is not None

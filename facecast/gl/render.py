@@ -224,6 +224,20 @@ class Renderer:
         buf.write(data)
         return buf
 
+    # Cached GL objects of a mesh's static arrays, for drawers that manage their own framebuffers
+    # and vertex buffers (facecast.gl.batch).
+    def texture(self, tex: np.ndarray):
+        """The cached GL texture of ``tex`` ((h, w, 3) uint8)."""
+        return self._texture(tex)
+
+    def index_buffer(self, faces: np.ndarray):
+        """The cached GL index buffer of ``faces`` ((f, 3) int)."""
+        return self._indices.get(faces, lambda a: self.ctx.buffer(a.astype("i4").tobytes()))
+
+    def uv_buffer(self, uv: np.ndarray):
+        """The cached GL buffer of ``uv`` ((n, 2) float)."""
+        return self._uvs.get(uv, lambda a: self.ctx.buffer(a.astype("f4").tobytes()))
+
     def render(self, meshes: Mesh | Sequence[Mesh], camera: Camera, light: Light | None = None,
                background=(0, 0, 0)) -> RenderResult:
         """Draw world-frame meshes seen by ``camera``.

@@ -7,6 +7,12 @@ linearly for at most ``max_extrapolation`` seconds, then fades the appearance to
 (C_G -> 0, the mean face) over ``fade`` seconds. Times inside the buffer are on the sender's
 clock; the offset to the receiver's clock is the smallest (arrival - capture) seen recently, i.e.
 the clock offset plus the fastest one-way delay.
+
+With ``adaptive`` set, each player's delay follows its own network: the transit time of every
+frame beyond the fastest one (its excess) is the jitter a delay must cover, so the delay is the
+``1 - late_target`` quantile of the recent excesses (a frame whose excess is above the delay
+arrives after its time was played), kept within a floor and a ceiling. It grows at once and
+shrinks gently. The RFC 3550 inter-arrival jitter estimate is reported next to it.
 """
 
 from __future__ import annotations
@@ -32,7 +38,12 @@ class PlayoutConfig:
     """delay: render this far (s) behind the newest frame; max_extrapolation: longest (s) to
     extrapolate past the newest frame; fade: seconds from full appearance to neutral after that;
     staleness: a frame older (s) than the render time minus this is dropped on arrival;
-    capacity: frames kept per player; offset_window: frames over which the clock offset is taken."""
+    capacity: frames kept per player; offset_window: frames over which the clock offset is taken.
+    adaptive: choose each player's delay from its jitter (``delay`` is then the starting value);
+    delay_floor, delay_ceiling: the bounds (s) of an adaptive delay; late_target: the share of
+    frames allowed to arrive after their time; margin: added to the quantile (s); shrink: the
+    share of the way a falling delay moves towards its target per frame; warmup: frames seen
+    before the delay adapts; jitter_window: frames over which the quantile is taken."""
 
     delay: float = 0.06
     max_extrapolation: float = 0.15
@@ -40,12 +51,62 @@ class PlayoutConfig:
     staleness: float = 1.0
     capacity: int = 64
     offset_window: int = 120
+    adaptive: bool = False
+    delay_floor: float = 0.002
+    delay_ceiling: float = 0.12
+    late_target: float = 0.01
+    margin: float = 0.001
+    shrink: float = 0.05
+    warmup: int = 10
+    jitter_window: int = 500
 
     def __post_init__(self) -> None:
         if min(self.delay, self.max_extrapolation, self.staleness) < 0 or self.fade <= 0:
             raise ValueError("playout times must be >= 0 (fade > 0)")
         if self.capacity < 2 or self.offset_window < 1:
             raise ValueError("playout capacity must be >= 2 and offset_window >= 1")
+        if not 0 <= self.delay_floor <= self.delay_ceiling or not 0 < self.late_target < 1:
+            raise ValueError("adaptive playout needs 0 <= delay_floor <= delay_ceiling and "
+                             "0 < late_target < 1")
+        if not 0 < self.shrink <= 1 or self.margin < 0 or not 1 <= self.warmup <= self.jitter_window:
+            raise ValueError("adaptive playout needs 0 < shrink <= 1, margin >= 0 and "
+                             "1 <= warmup <= jitter_window")
+
+
+class JitterDelay:
+    """The adaptive playout delay of one stream from its transit times (arrival - capture, s).
+
+    ``delay`` is the ``1 - late_target`` quantile of the excess transit (transit minus the
+    smallest in the last ``jitter_window``) plus ``margin``, within [delay_floor, delay_ceiling];
+    it rises to a higher target at once and falls by ``shrink`` of the gap per frame. ``jitter`` is RFC 3550's
+    running estimate J += (|D| - J) / 16 over consecutive transits. Pure logic: times passed in."""
+
+    def __init__(self, config: PlayoutConfig) -> None:
+        self.config = config
+        self._transits: deque[float] = deque(maxlen=config.jitter_window)
+        self._last: float | None = None
+        self.jitter = 0.0
+        self.delay = float(np.clip(config.delay, config.delay_floor, config.delay_ceiling)
+                           if config.adaptive else config.delay)
+
+    def reset(self) -> None:
+        self._transits.clear()
+        self._last = None
+
+    def observe(self, transit: float) -> float:
+        """Take one frame's transit time (s); returns the delay to use from now on."""
+        if self._last is not None:
+            self.jitter += (abs(transit - self._last) - self.jitter) / 16.0
+        self._last = transit
+        self._transits.append(transit)
+        cfg = self.config
+        if not cfg.adaptive or len(self._transits) < cfg.warmup:
+            return self.delay
+        excess = np.asarray(self._transits) - min(self._transits)
+        target = float(np.quantile(excess, 1.0 - cfg.late_target)) + cfg.margin
+        target = min(max(target, cfg.delay_floor), cfg.delay_ceiling)
+        self.delay = target if target >= self.delay else self.delay + cfg.shrink * (target - self.delay)
+        return self.delay
 
 
 @dataclass(frozen=True, eq=False)
@@ -117,6 +178,14 @@ class PlayerBuffer:
         self._seen_set: set[int] = set()
         self._delays: deque[float] = deque(maxlen=config.offset_window)
         self.counts: dict[str, int] = dict.fromkeys(COUNTERS, 0)
+        self.jitter = JitterDelay(config)
+        self.late = 0        # frames that arrived after the render time had passed them
+        self.timed = 0       # frames whose lateness was judged
+
+    @property
+    def delay(self) -> float:
+        """The playout delay (s) in use: the configured one, or the adaptive estimate."""
+        return self.jitter.delay
 
     @property
     def offset(self) -> float | None:
@@ -126,7 +195,19 @@ class PlayerBuffer:
     def render_time(self, now: float) -> float | None:
         """Sender-clock time to show at receiver time ``now``."""
         offset = self.offset
-        return None if offset is None else now - offset - self.config.delay
+        return None if offset is None else now - offset - self.delay
+
+    def next_due(self, now: float) -> float | None:
+        """Receiver time at which the next frame after the render time at ``now`` becomes due
+        (the render time reaches its capture time); None when no such frame is waiting."""
+        t = self.render_time(now)
+        if t is None:
+            return None
+        times = [f.capture_time for f in self._frames]
+        i = bisect.bisect_right(times, t)
+        if i >= len(times):
+            return None
+        return times[i] + self.offset + self.delay
 
     def _remember(self, seq: int) -> None:
         if len(self._seen) == self._seen.maxlen:
@@ -140,6 +221,7 @@ class PlayerBuffer:
         self._seen.clear()
         self._seen_set.clear()
         self._delays.clear()
+        self.jitter.reset()
         self._newest_time = -np.inf
         self._max_seq = -1
 
@@ -161,8 +243,13 @@ class PlayerBuffer:
             return "old"
         self._max_seq = max(self._max_seq, frame.seq)
         self._remember(frame.seq)
-        self._delays.append(arrival - frame.capture_time)
+        transit = arrival - frame.capture_time
+        self._delays.append(transit)
         t = self.render_time(arrival)
+        if t is not None and frame.capture_time > self._newest_time - 1e-9:
+            self.timed += 1
+            self.late += frame.capture_time < t
+        self.jitter.observe(transit)
         if t is not None and frame.capture_time < t - self.config.staleness:
             return "stale"
         if frame.mode == "lost":
@@ -226,6 +313,23 @@ class Playout:
             if s is not None:
                 shown[player] = s
         return shown
+
+    def next_due(self, now: float) -> float | None:
+        """The earliest receiver time at which some player's next frame becomes due, or None."""
+        due = [d for b in self._players.values() if (d := b.next_due(now)) is not None]
+        return min(due) if due else None
+
+    def delay_of(self, player: str) -> float:
+        """The player's playout delay now (s); the configured one for an unknown player."""
+        buffer = self._players.get(player)
+        return buffer.delay if buffer is not None else self.config.delay
+
+    def delays(self) -> dict[str, dict[str, float]]:
+        """player -> {"delay_ms", "jitter_ms", "late_share"}: its playout delay now, the RFC 3550
+        jitter estimate and the share of its frames that arrived after their time."""
+        return {p: {"delay_ms": 1000.0 * b.delay, "jitter_ms": 1000.0 * b.jitter.jitter,
+                    "late_share": b.late / b.timed if b.timed else 0.0}
+                for p, b in sorted(self._players.items())}
 
     def despawn(self, player: str) -> bool:
         """Forget a player (its liveliness token went); True if it was there."""

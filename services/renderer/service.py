@@ -1,15 +1,24 @@
 """The renderer service: subscribe to a session, fetch each player's profile on join, play out
-their frames, retarget ``C_A = A0 · C_G`` and draw the avatar; despawn when a player leaves.
+their frames, retarget ``C_A = A0 · C_G`` and draw the avatars; despawn when a player leaves.
 
 Nothing here runs inside a zenoh callback: samples wait in the bus's inboxes and ``step`` drains
-them from the render loop. Bad messages are counted and logged, never raised.
+them from the render loop. Profiles are fetched by worker threads, so a player joining never
+holds up the others' drawing. ``step`` draws a player only when what it shows changed: a new
+frame became due (its capture time plus the playout delay), or, while it extrapolates, fades or
+interpolates between frames, at most every ``redraw_interval``; all players of a step are drawn
+in one pass when the drawer can (GridDrawer). What arrives while a step runs waits for the next
+one, which draws only the newest state: a renderer that falls behind skips, it does not queue.
+Bad messages are counted and logged, never raised.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import queue
+import threading
 import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,7 +40,11 @@ log = logging.getLogger("facecast.renderer")
 class RendererConfig:
     """session: the session to watch; player: one player or None for all; avatar: which avatar to
     draw for every player (None: the first avatar of each profile that this renderer has);
-    profile_timeout: seconds to wait for a profile reply; profile_retry: seconds between tries."""
+    profile_timeout: seconds to wait for a profile reply; profile_retry: seconds between tries;
+    fetchers: threads fetching profiles (0: fetch inside ``step``, as a test may want);
+    redraw_interval: shortest time (s) between two draws of a player showing the same frame;
+    keep_newest: decode only this many of each player's newest frames per step, skipping older
+    ones that a late step found waiting (None: every frame, as a test counting them wants)."""
 
     session: str
     player: str | None = None
@@ -39,6 +52,9 @@ class RendererConfig:
     playout: PlayoutConfig = field(default_factory=lambda: PlayoutConfig(delay=0.05))
     profile_timeout: float = 1.0
     profile_retry: float = 1.0
+    fetchers: int = 4
+    redraw_interval: float = 0.04
+    keep_newest: int | None = None
 
 
 @dataclass
@@ -47,8 +63,16 @@ class _Player:
     avatar: str | None = None
     atm: np.ndarray | None = None
     next_fetch: float = 0.0
+    fetching: bool = False
     problem: str = ""
     drawn: int = 0
+    shown: tuple | None = None           # (seq, state, pose, appearance) last drawn
+    last_draw: float = -float("inf")
+    first_draw: float | None = None
+    seqs: int = 0                        # distinct frames drawn
+    last_seq: int = -1
+    latencies: deque = field(default_factory=lambda: deque(maxlen=512))
+    arrivals: dict = field(default_factory=dict)  # seq -> receiver time, the last few frames
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,6 +90,8 @@ class Drawn:
     seq: int
     capture_time: float
     drawn_at: float
+    delay: float = 0.0
+    arrived_at: float | None = None
 
 
 class RendererService:
@@ -82,10 +108,16 @@ class RendererService:
         self.rejects = RejectCounter(log, "message")
         self.players: dict[str, _Player] = {}
         self.counts: dict[str, int] = {"frames": 0, "no_profile": 0, "no_avatar": 0,
-                                       "joined": 0, "left": 0, "drawn": 0}
+                                       "joined": 0, "left": 0, "drawn": 0, "superseded": 0}
         self._frames = bus.subscribe(pattern(config.session, "frame", config.player), capacity=4096,
                                      max_payload=FRAME_MAX_BYTES)
         self._presence = bus.watch(pattern(config.session, "online", config.player))
+        self._asks: queue.Queue[str | None] = queue.Queue()
+        self._answers: queue.Queue[tuple[str, bytes | None]] = queue.Queue()
+        self._fetchers = [threading.Thread(target=self._fetch_loop, name=f"profile fetch {i}",
+                                           daemon=True) for i in range(config.fetchers)]
+        for t in self._fetchers:
+            t.start()
 
     # --- players -------------------------------------------------------------------------------
 
@@ -97,12 +129,43 @@ class RendererService:
             log.info("player %s joined", name)
         return p
 
+    def _fetch_loop(self) -> None:
+        while True:
+            name = self._asks.get()
+            if name is None:
+                return
+            try:
+                payload = self.bus.get(profile_key(self.config.session, name),
+                                       timeout=self.config.profile_timeout)
+            except Exception as exc:  # a closed bus or a network failure: try again later
+                log.debug("profile fetch for %s failed: %s", name, exc)
+                payload = None
+            self._answers.put((name, payload))
+
     def _fetch_profile(self, name: str, p: _Player, now: float) -> None:
-        if p.profile is not None or now < p.next_fetch:
+        if p.profile is not None or p.fetching or now < p.next_fetch:
             return
         p.next_fetch = now + self.config.profile_retry
+        if self._fetchers:
+            p.fetching = True
+            self._asks.put(name)
+            return
+        payload = self.bus.get(profile_key(self.config.session, name), timeout=self.config.profile_timeout)
+        self._take_profile(name, p, payload)
+
+    def _take_answers(self) -> None:
+        while True:
+            try:
+                name, payload = self._answers.get_nowait()
+            except queue.Empty:
+                return
+            p = self.players.get(name)
+            if p is not None and p.profile is None:
+                p.fetching = False
+                self._take_profile(name, p, payload)
+
+    def _take_profile(self, name: str, p: _Player, payload: bytes | None) -> None:
         key = profile_key(self.config.session, name)
-        payload = self.bus.get(key, timeout=self.config.profile_timeout)
         if payload is None:
             self._problem(p, name, "no profile answered yet on " + key)
             return
@@ -155,11 +218,18 @@ class RendererService:
                     self.counts["left"] += 1
                     log.info("player %s left", name)
                 self.playout.despawn(name)
+                remove = getattr(self.drawer, "remove", None)
+                if remove is not None:
+                    remove(name)
             else:
                 self._player(name)
 
     def _take_frames(self, now: float) -> None:
-        for msg in self._frames.drain():
+        msgs = self._frames.drain()
+        keep = self.config.keep_newest
+        if keep is not None:
+            msgs = self._newest(msgs, keep)
+        for msg in msgs:
             self.counts["frames"] += 1
             try:
                 name = parse_key(msg.key).player
@@ -174,42 +244,125 @@ class RendererService:
             frame = self.rejects.guard(decode_frame, msg.payload, p.profile.ranges, key=msg.key)
             if frame is not None:
                 self.playout.push(name, frame, msg.received)
+                p.arrivals[frame.seq] = msg.received
+                if len(p.arrivals) > 128:
+                    del p.arrivals[next(iter(p.arrivals))]
+
+    def _newest(self, msgs: list, keep: int) -> list:
+        """The last ``keep`` messages of each key, in arrival order; the older ones of a step
+        are skipped (counted as superseded): a renderer that fell behind catches up at once."""
+        seen: dict[str, int] = {}
+        kept = []
+        for msg in reversed(msgs):
+            n = seen.get(msg.key, 0)
+            seen[msg.key] = n + 1
+            if n < keep:
+                kept.append(msg)
+        self.counts["superseded"] += len(msgs) - len(kept)
+        kept.reverse()
+        return kept
+
+    def _changed(self, p: _Player, shown, now: float) -> bool:
+        """Whether ``shown`` must be drawn: a new frame or state at once, other changes (motion
+        between frames, extrapolation, the fade) at most every redraw_interval."""
+        last = p.shown
+        if last is None or last[0] != shown.seq or last[1] != shown.state:
+            return True
+        if now - p.last_draw < self.config.redraw_interval:
+            return False
+        return not (np.array_equal(last[2], shown.pose) and np.array_equal(last[3], shown.appearance))
 
     def step(self) -> list[Drawn]:
-        """Take what arrived, then draw every player that has something to show."""
+        """Take what arrived, then draw every player whose picture changed, in one pass."""
         now = self.clock()
+        self._take_answers()
         # Frames first: those sent just before a player left must not bring it back.
         self._take_frames(now)
         self._take_presence()
         for name, p in self.players.items():
             if p.profile is None:
                 self._fetch_profile(name, p, now)
-        out = []
+        todo = []
         for name, shown in self.playout.sample(now).items():
             p = self.players.get(name)
             if p is None or p.atm is None:
                 self.counts["no_avatar"] += 1
                 continue
-            model = self.avatars[p.avatar]
-            c_avatar = retarget(p.atm, shown.appearance)
-            rgb = self.drawer.draw(model, c_avatar, shown.pose)
+            if self._changed(p, shown, now):
+                todo.append((name, p, shown, retarget(p.atm, shown.appearance)))
+        if not todo:
+            return []
+        draw_players = getattr(self.drawer, "draw_players", None)
+        if draw_players is not None:
+            images = draw_players([(name, self.avatars[p.avatar], c, shown.pose)
+                                   for name, p, shown, c in todo])
+        else:
+            images = {name: self.drawer.draw(self.avatars[p.avatar], c, shown.pose)
+                      for name, p, shown, c in todo}
+        drawn_at = self.clock()
+        out = []
+        for name, p, shown, c_avatar in todo:
+            capture_time = shown.render_time - shown.age
             p.drawn += 1
             self.counts["drawn"] += 1
-            out.append(Drawn(player=name, avatar=p.avatar, rgb=rgb, c_avatar=c_avatar,
+            p.shown = (shown.seq, shown.state, shown.pose, shown.appearance)
+            p.last_draw = now
+            if p.first_draw is None:
+                p.first_draw = drawn_at
+            if shown.seq != p.last_seq:
+                p.seqs += 1
+                p.last_seq = shown.seq
+                latency = drawn_at - capture_time
+                if abs(latency) < 3600.0:  # a sender clock far off says nothing about latency
+                    p.latencies.append(latency)
+            out.append(Drawn(player=name, avatar=p.avatar, rgb=images[name], c_avatar=c_avatar,
                              appearance=shown.appearance, pose=shown.pose, state=shown.state,
-                             seq=shown.seq, capture_time=shown.render_time - shown.age,
-                             drawn_at=self.clock()))
+                             seq=shown.seq, capture_time=capture_time, drawn_at=drawn_at,
+                             delay=self.playout.delay_of(name), arrived_at=p.arrivals.get(shown.seq)))
         return out
+
+    def next_wake(self) -> float:
+        """When (on the service's clock) ``step`` has something to draw next without new
+        arrivals: the next frame coming due, or a redraw of a player still changing."""
+        now = self.clock()
+        wake = self.playout.next_due(now)
+        wake = now + 1.0 if wake is None else wake
+        interval = self.config.redraw_interval
+        for p in self.players.values():
+            if p.shown is not None and p.shown[1] != "held" and not (
+                    p.shown[1] == "stale" and not np.any(p.shown[3])):
+                # a redraw that was due but found nothing changed is looked at again later
+                redraw = p.last_draw + interval
+                wake = min(wake, redraw if redraw > now else now + interval)
+        return wake
+
+    def wait(self, timeout: float) -> bool:
+        """Block until frames arrive (True) or ``timeout`` seconds pass (False)."""
+        return self._frames.wait(max(timeout, 0.0))
 
     def stats(self) -> dict:
         inbox = self._frames.inbox
+        delays = self.playout.delays()
+        now = self.clock()
+        players = {}
+        for n, p in self.players.items():
+            lat = np.array(p.latencies) * 1000.0
+            ran = now - p.first_draw if p.first_draw is not None else 0.0
+            players[n] = {"avatar": p.avatar, "drawn": p.drawn, "problem": p.problem,
+                          "frames_drawn": p.seqs,
+                          "fps": p.seqs / ran if ran > 0 else 0.0,
+                          "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
+                          "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
+                          **delays.get(n, {})}
         return {"counts": dict(self.counts), "playout": self.playout.counts(),
                 "inbox": {"dropped": inbox.dropped, "oversize": inbox.oversize},
-                "rejected": self.rejects.counts,
-                "players": {n: {"avatar": p.avatar, "drawn": p.drawn, "problem": p.problem}
-                            for n, p in self.players.items()}}
+                "rejected": self.rejects.counts, "players": players}
 
     def close(self) -> None:
+        for _ in self._fetchers:
+            self._asks.put(None)
+        for t in self._fetchers:
+            t.join(self.config.profile_timeout + 5.0)
         self._frames.close()
         self._presence.close()
 
@@ -224,7 +377,8 @@ class FrameLog:
     def write(self, d: Drawn) -> None:
         self._f.write(json.dumps({
             "player": d.player, "avatar": d.avatar, "seq": d.seq, "state": d.state,
-            "capture_time": d.capture_time, "drawn_at": d.drawn_at,
+            "capture_time": d.capture_time, "drawn_at": d.drawn_at, "arrived_at": d.arrived_at,
+            "delay": d.delay,
             "c_avatar": d.c_avatar.tolist(), "appearance": d.appearance.tolist(),
             "pose": d.pose.tolist()}) + "\n")
         self._f.flush()

@@ -1,0 +1,200 @@
+"""Draw every player of a session in one pass: each player owns a tile of one page (a near-square
+grid of equal tiles), the players of a pass are drawn into their tiles of one framebuffer, and
+only the rows drawn are read back.
+
+An avatar whose ``mesh(C_A)`` is its vertex map's vertices on a fixed triangulation, uv and
+texture (checked once per avatar) has the vertices and normals of all its players of a pass
+computed in one batch, on a coarser level of detail (vertex clustering at about ``lod_pixels``
+pixels of the tile: small tiles do not need every triangle, and the software rasteriser's time
+goes with the triangle count); any other avatar is drawn from ``mesh(C_A)`` as it is.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from facecast.geometry import euler_to_matrix
+from facecast.gl.batch import Tile, TileRenderer, batch_normals, cluster_lod, incidence
+from facecast.mesh import Mesh
+
+from .draw import NEUTRAL_POSE, AvatarDrawer
+
+
+@dataclass(frozen=True, eq=False)
+class _Linear:
+    """What an avatar's mesh is made of when it is linear in C_A: the kept vertices (k,) of the
+    level of detail, its template mesh (faces, uv, texture) and face incidence for the normals."""
+
+    keep: np.ndarray
+    template: Mesh
+    corners: object
+
+
+def pose_motion(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Pose P (6,) -> (R (3, 3), t (3,), scale) as AvatarDrawer.draw applies it."""
+    pose = np.asarray(pose, dtype=np.float64)
+    R = euler_to_matrix(pose[0], pose[1], pose[2])
+    scale = float(np.clip(pose[5], 0.5, 2.0)) if pose[5] > 0 else 1.0
+    return R, np.array([pose[3], pose[4], 0.0]), scale
+
+
+def grid_shape(n: int) -> tuple[int, int]:
+    """(columns, rows) of the near-square grid holding ``n`` >= 1 tiles."""
+    cols = math.ceil(math.sqrt(max(n, 1)))
+    return cols, math.ceil(max(n, 1) / cols)
+
+
+class GridDrawer(AvatarDrawer):
+    """An AvatarDrawer whose ``width`` x ``height`` is each player's tile, drawing many players
+    per pass with ``draw_players``. Players keep their tile while they stay; the page grows (and
+    is drawn again whole) when more players come than it holds. lod_pixels: the clustering cell
+    in pixels of the tile (0: every triangle); trilinear: texture sampling as AvatarDrawer's
+    (else bilinear from the nearest mip level, see TileRenderer)."""
+
+    def __init__(self, width: int = 160, height: int = 120, distance: float = 0.8, light=None,
+                 background=(38, 42, 52), lod_pixels: float = 2.5, trilinear: bool = False):
+        super().__init__(width, height, distance, light, background)
+        self.lod_pixels = lod_pixels
+        self.trilinear = trilinear
+        self._tiles: TileRenderer | None = None
+        self._slots: dict[str, int] = {}
+        self._last: dict[str, tuple] = {}      # player -> (avatar, c_avatar, pose) last drawn
+        self._linear: dict[str, _Linear | None] = {}
+        self._capacity = 0
+
+    # --- layout --------------------------------------------------------------------------------
+
+    def origin(self, player: str) -> tuple[int, int] | None:
+        """(x, y) of the player's tile in the page, None if it has none."""
+        i = self._slots.get(player)
+        if i is None:
+            return None
+        cols, _ = grid_shape(self._capacity)
+        r, c = divmod(i, cols)
+        return c * self.width, r * self.height
+
+    def layout(self) -> dict[str, tuple[int, int]]:
+        """player -> (x, y) of its tile."""
+        return {p: self.origin(p) for p in sorted(self._slots)}
+
+    def remove(self, player: str) -> None:
+        """Give the player's tile back (a later player takes it)."""
+        self._slots.pop(player, None)
+        self._last.pop(player, None)
+
+    def _place(self, players: list[str]) -> bool:
+        """Give each new player a tile; True when the page had to grow."""
+        grew = False
+        for p in players:
+            if p in self._slots:
+                continue
+            used = set(self._slots.values())
+            i = next(k for k in range(len(used) + 1) if k not in used)
+            self._slots[p] = i
+            if i >= self._capacity:
+                self._capacity = max(4 * self._capacity, 1) if self._capacity else 1
+                while self._capacity <= i:
+                    self._capacity *= 4
+                grew = True
+        return grew
+
+    def page_size(self) -> tuple[int, int]:
+        cols, rows = grid_shape(self._capacity)
+        return cols * self.width, rows * self.height
+
+    # --- meshes --------------------------------------------------------------------------------
+
+    def _linear_of(self, avatar) -> _Linear | None:
+        """The avatar's template when its mesh(C_A) is linear through its vertex map (tried with
+        two parameter vectors, one far outside the usual range), else None."""
+        if avatar.name in self._linear:
+            return self._linear[avatar.name]
+        found = None
+        vm = getattr(avatar, "vertex_map", None)
+        if vm is not None:
+            n = int(vm.n_params)
+            rng = np.random.default_rng(0)
+            probes = [np.zeros(n), rng.normal(0.0, 2.0, n)]
+            meshes = [avatar.mesh(c) for c in probes]
+            a, b = meshes
+            same_rest = (np.array_equal(a.faces, b.faces) and np.array_equal(a.uv, b.uv)
+                         and np.array_equal(a.texture, b.texture))
+            linear = all(np.allclose(m.vertices, vm.vertices(c), atol=1e-6)
+                         for m, c in zip(meshes, probes, strict=True))
+            if same_rest and linear:
+                normals = batch_normals(b.vertices[None], a.faces)[0]
+                if np.allclose(normals, b.normals, atol=1e-4):
+                    cell = self.lod_pixels * self.distance / float(self.camera_for(avatar).K[0, 0])
+                    keep, faces = cluster_lod(a.vertices, a.faces, a.uv, cell, uv_cell=0.1)
+                    lod = Mesh(vertices=a.vertices[keep], faces=faces, uv=a.uv[keep], texture=a.texture)
+                    found = _Linear(keep, lod, incidence(faces, len(keep)))
+        self._linear[avatar.name] = found
+        return found
+
+    def _meshes(self, avatar, c_avatars: list[np.ndarray]) -> list[tuple[Mesh, object, object]]:
+        """(mesh, vertices or None, normals or None) per C_A: the template with batched
+        vertices and normals for a linear avatar, else mesh(C_A) itself."""
+        linear = self._linear_of(avatar)
+        if linear is None:
+            return [(avatar.mesh(c), None, None) for c in c_avatars]
+        t = linear.template
+        V = avatar.vertex_map.vertices(np.stack(c_avatars))[:, linear.keep].astype(np.float32)
+        N = batch_normals(V, t.faces, linear.corners)
+        return [(t, v, nrm) for v, nrm in zip(V, N, strict=True)]
+
+    def warm(self, avatar) -> None:
+        """Do the first-draw work for ``avatar`` now (GL program, its template, level of detail,
+        texture and buffers), so that the first players' frames do not wait for it."""
+        if self._tiles is None:
+            self._tiles = TileRenderer(trilinear=self.trilinear)
+        linear = self._linear_of(avatar)
+        mesh = linear.template if linear is not None else avatar.mesh(np.zeros(avatar.vertex_map.n_params))
+        self._tiles.prepare(mesh)
+
+    def batches(self, avatar) -> bool:
+        """Whether the players of ``avatar`` get their meshes in one batch (its mesh is linear)."""
+        return self._linear_of(avatar) is not None
+
+    # --- drawing -------------------------------------------------------------------------------
+
+    def draw_players(self, items: list[tuple[str, object, np.ndarray, np.ndarray]]) -> dict[str, np.ndarray]:
+        """Draw (player, avatar, C_A (n,), pose P (6,)) items in one pass, each into its tile.
+        Returns player -> (height, width, 3) uint8 RGB of its tile (every player's when the
+        page grew and all of them were drawn again)."""
+        if self._tiles is None:
+            self._tiles = TileRenderer(trilinear=self.trilinear)
+        for player, avatar, c, pose in items:
+            self._last[player] = (avatar, c, pose)
+        grew = self._place([it[0] for it in items])
+        fresh = self._tiles.resize(self.page_size(), self.background)
+        if grew or fresh:
+            todo = [(p, *self._last[p]) for p in sorted(self._last)]
+        else:
+            todo = items
+        if not todo:
+            return {}
+        by_avatar: dict[str, list] = {}
+        for it in todo:
+            by_avatar.setdefault(it[1].name, []).append(it)
+        tiles, players = [], []
+        for group in by_avatar.values():
+            avatar = group[0][1]
+            cam = self.camera_for(avatar)
+            for (player, _, _, pose), (mesh, v, n) in zip(group, self._meshes(avatar, [g[2] for g in group]),
+                                                          strict=True):
+                R, t, s = pose_motion(pose if pose is not None else NEUTRAL_POSE)
+                tiles.append(Tile(mesh, cam, self.origin(player), R, t, s, v, n))
+                players.append(player)
+        top, rows = self._tiles.draw(tiles, self.light, self.background)
+        out = {}
+        for player, tile in zip(players, tiles, strict=True):
+            x, y = tile.origin
+            out[player] = np.ascontiguousarray(rows[y - top:y - top + self.height, x:x + self.width])
+        return out
+
+    def page(self) -> np.ndarray | None:
+        """The whole page as last drawn, (H, W, 3) uint8; None before the first pass."""
+        return None if self._tiles is None or self._tiles.page is None else self._tiles.read()

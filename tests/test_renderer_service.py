@@ -1,0 +1,118 @@
+"""The renderer service over the in-memory bus: players drawn only when
+what they show changes, one pass for all, the newest frames kept when a step comes late."""
+
+import time
+
+import numpy as np
+
+from bench.stream import bench_profile, studio_avatar
+from protocol.codec import encode_frame, encode_profile
+from protocol.keys import frame_key, online_key, profile_key
+from protocol.messages import Frame
+from services.memory_bus import InMemoryBus, InMemoryNetwork
+from services.renderer.playout import PlayoutConfig
+from services.renderer.service import RendererConfig, RendererService
+
+
+class CountingDrawer:
+    """Records each pass: the players drawn together (draws nothing)."""
+
+    def __init__(self):
+        self.passes = []
+
+    def draw_players(self, items):
+        self.passes.append(sorted(name for name, *_ in items))
+        return {name: np.zeros((2, 2, 3), np.uint8) for name, *_ in items}
+
+
+def world(names, config):
+    avatar = studio_avatar()
+    net = InMemoryNetwork()
+    senders = {}
+    for i, name in enumerate(names):
+        bus = InMemoryBus(net)
+        profile = bench_profile(name, avatar.vertex_map.n_params, np.random.default_rng(i))
+        bus.serve(profile_key("s", name), encode_profile(profile))
+        bus.declare_token(online_key("s", name))
+        senders[name] = (bus, profile.ranges)
+    drawer = CountingDrawer()
+    service = RendererService(InMemoryBus(net), config, {"cartoon": avatar}, drawer)
+    return service, senders, drawer
+
+
+def send(senders, name, seq):
+    bus, ranges = senders[name]
+    c = np.full(24, 0.1 * seq)
+    bus.put(frame_key("s", name), encode_frame(Frame(seq=seq, capture_time=time.time() - 0.002,
+                                                     pose=np.array([0, 0, 0, 0, 0, 1.0]),
+                                                     appearance=c, fit_error=0.1), ranges))
+
+
+def test_unchanged_players_are_not_redrawn_and_a_step_draws_all_in_one_pass():
+    # no extrapolation, a fade and a redraw interval far longer than the test
+    config = RendererConfig(session="s", playout=PlayoutConfig(delay=0.0, max_extrapolation=0.0,
+                                                               fade=1000.0),
+                            fetchers=0, redraw_interval=1000.0)
+    service, senders, drawer = world(["alice", "bob"], config)
+    service.step()  # presence: both join, profiles fetched
+    for seq in range(3):
+        for name in senders:
+            send(senders, name, seq)
+        drawn = service.step()
+        assert sorted(d.player for d in drawn) == ["alice", "bob"]
+    assert drawer.passes == [["alice", "bob"]] * 3
+    send(senders, "alice", 3)  # only alice sends: only alice is drawn
+    assert [(d.player, d.seq) for d in service.step()] == [("alice", 3)]
+    for _ in range(5):  # nothing new: nothing drawn, however often the loop steps
+        assert service.step() == []
+    assert len(drawer.passes) == 4
+
+
+def test_a_faded_player_rests():
+    config = RendererConfig(session="s", playout=PlayoutConfig(delay=0.0, max_extrapolation=0.0,
+                                                               fade=0.2),
+                            fetchers=0, redraw_interval=0.01)
+    service, senders, _ = world(["alice"], config)
+    service.step()
+    send(senders, "alice", 0)
+    faded = []
+
+    def neutral():
+        faded.extend(d for d in service.step())
+        return faded and not np.any(faded[-1].appearance)
+
+    deadline = time.monotonic() + 30
+    while not neutral():
+        assert time.monotonic() < deadline, [d.state for d in faded]
+        time.sleep(0.005)
+    assert {d.state for d in faded[1:]} == {"stale"}
+    for _ in range(5):  # faded to neutral: nothing changes any more
+        assert service.step() == []
+    assert service.next_wake() > time.time() + 0.5  # and nothing is due
+
+
+def test_a_late_step_decodes_only_each_players_newest_frames():
+    config = RendererConfig(session="s", playout=PlayoutConfig(delay=0.0), fetchers=0, keep_newest=2)
+    service, senders, _ = world(["alice"], config)
+    service.step()
+    for seq in range(10):
+        send(senders, "alice", seq)
+    drawn = service.step()
+    assert [d.seq for d in drawn] == [9]
+    assert service.counts["superseded"] == 8 and service.playout.counts()["accepted"] == 2
+    assert service.counts["frames"] == 2
+
+
+def test_profiles_are_fetched_off_the_render_thread():
+    config = RendererConfig(session="s", playout=PlayoutConfig(delay=0.0), fetchers=2)
+    service, senders, _ = world(["alice", "bob"], config)
+    try:
+        deadline = time.monotonic() + 30
+        while any(p.profile is None for p in service.players.values()) or len(service.players) < 2:
+            assert time.monotonic() < deadline, service.stats()
+            service.step()
+            time.sleep(0.005)
+        send(senders, "alice", 0)
+        assert [d.player for d in service.step()] == ["alice"]
+    finally:
+        service.close()
