@@ -28,6 +28,8 @@ AVATAR_KIND = "facecast-avatar"
 AVATAR_FILE = "avatar.npz"
 AVATAR_MODEL_FILE = "avatar_model.npz"
 ENV_AVATARS = "FACECAST_AVATARS"
+UNTEXTURED_RGB = (200, 170, 150)
+"""The colour an avatar file without a texture is drawn in."""
 
 
 @functools.lru_cache(maxsize=8)
@@ -128,7 +130,8 @@ class AvatarModel:
     name; model: the avatar's AAM; C_A: (k, n) key-expression parameters; vertex_map: VertexMap;
     faces (f, 3) int32, uv (n_vertices, 2) float32, texture (h, w, 3) uint8: the avatar's mesh;
     weights: (k, n_aus) key-expression AUs; frames: (k,) their H-database frames; replaced: edited keys;
-    d_eye: the neutral avatar's eye-centre distance (metres).
+    d_eye: the neutral avatar's eye-centre distance (metres); source: "studio" or the glTF/VRM file's name
+    it was imported from.
     """
 
     name: str
@@ -142,6 +145,7 @@ class AvatarModel:
     frames: np.ndarray
     d_eye: float
     replaced: tuple[int, ...] = ()
+    source: str = "studio"
 
     @property
     def k(self) -> int:
@@ -155,7 +159,8 @@ class AvatarModel:
     def describe(self) -> str:
         m = self.model
         edited = f", {len(self.replaced)} edited by the user ({list(self.replaced)})" if self.replaced else ""
-        return (f"avatar {self.name!r}: {self.k} key expressions{edited}; appearance model with "
+        origin = "" if self.source == "studio" else f" from {self.source}"
+        return (f"avatar {self.name!r}{origin}: {self.k} key expressions{edited}; appearance model with "
                 f"{m.n_params} parameters ({m.n_shape} shape, {m.n_texture} texture modes); "
                 f"{self.vertex_map.mean.shape[0]} vertices, D_eye {1000 * self.d_eye:.1f} mm")
 
@@ -201,7 +206,8 @@ def avatar_database(avatar, name: str, keys: KeyExpressions,
                           replaced=tuple(sorted(int(i) for i in replacements)))
 
 
-def build_avatar_model(avatar, db: AvatarDatabase, variance: float = 0.98, frame: int = 64) -> AvatarModel:
+def build_avatar_model(avatar, db: AvatarDatabase, variance: float = 0.98, frame: int = 64,
+                       source: str = "studio") -> AvatarModel:
     """The avatar's appearance model from its database, C_A of every key expression and the vertex map."""
     from facecast.aam.model import AAM
     from facecast.metrics import d_eye
@@ -215,7 +221,22 @@ def build_avatar_model(avatar, db: AvatarDatabase, variance: float = 0.98, frame
                        faces=np.asarray(avatar.faces, dtype=np.int32),
                        uv=np.asarray(avatar.uv, dtype=np.float32),
                        texture=np.asarray(avatar.texture, dtype=np.uint8), weights=db.weights,
-                       frames=db.frames, d_eye=float(d_eye(neutral)), replaced=db.replaced)
+                       frames=db.frames, d_eye=float(d_eye(neutral)), replaced=db.replaced, source=source)
+
+
+def enrol_head(avatar, name: str, keys: KeyExpressions, variance: float = 1.0,
+               replacements: Mapping[int, np.ndarray] | None = None,
+               export_dir: str | os.PathLike | None = None, quiet: bool = False,
+               source: str = "studio") -> AvatarModel:
+    """The avatar database and model of any head with the studio's interface (a studio avatar or an
+    imported glTF one): realise the key expressions, optionally export them as OBJ, build the model."""
+    from facecast.progress import Progress
+
+    with Progress(keys.k, f"avatar {name}", quiet=quiet) as bar:
+        db = avatar_database(avatar, name, keys, replacements, progress=lambda i: bar.advance())
+    if export_dir is not None:
+        export_key_meshes(db, avatar, export_dir)
+    return build_avatar_model(avatar, db, variance=variance, source=source)
 
 
 def read_replacements(specs, avatar) -> dict[int, np.ndarray]:
@@ -262,7 +283,7 @@ def save_avatar(am: AvatarModel, directory: str | os.PathLike) -> Path:
     arrays = {"C_A": am.C_A, "mean": am.vertex_map.mean, "D": am.vertex_map.D, "faces": am.faces,
               "uv": am.uv, "texture": am.texture, "weights": am.weights, "frames": np.asarray(am.frames),
               "replaced": np.asarray(am.replaced, dtype=np.int64)}
-    meta = {"name": am.name, "d_eye": am.d_eye}
+    meta = {"name": am.name, "d_eye": am.d_eye, "source": am.source}
     io.save_arrays(d / AVATAR_FILE, arrays, meta, AVATAR_KIND)
     return d / AVATAR_FILE
 
@@ -279,11 +300,15 @@ def load_avatar(directory: str | os.PathLike) -> AvatarModel:
     if not (d / AVATAR_FILE).is_file():
         raise ModelFileError(f"no avatar in {d}; build it with 'facecast enroll avatar --avatar {d.name}'")
     arrays, meta = io.load_arrays(d / AVATAR_FILE, AVATAR_KIND)
-    need = ("C_A", "mean", "D", "faces", "uv", "texture", "weights", "frames", "replaced")
+    need = ("C_A", "mean", "D", "faces", "weights", "frames", "replaced")
     missing = [k for k in need if k not in arrays]
     if missing or not isinstance(meta, Mapping) or "name" not in meta:
         raise ModelFileError(f"{d / AVATAR_FILE} lacks {', '.join(missing) or 'its name'}; rebuild it")
     model = io.load_model(d / AVATAR_MODEL_FILE)
+    arrays = dict(arrays)
+    if "texture" not in arrays or "uv" not in arrays:  # a file without a texture: one plain skin colour
+        arrays["texture"] = np.full((4, 4, 3), UNTEXTURED_RGB, np.uint8)
+        arrays["uv"] = np.full((np.shape(arrays["mean"])[0], 2), 0.5, np.float32)
     try:
         vmap = VertexMap(arrays["mean"], arrays["D"])
         C_A = np.asarray(arrays["C_A"], dtype=np.float64)
@@ -300,5 +325,6 @@ def load_avatar(directory: str | os.PathLike) -> AvatarModel:
                        uv=np.asarray(arrays["uv"], dtype=np.float32),
                        texture=np.asarray(arrays["texture"], dtype=np.uint8), weights=arrays["weights"],
                        frames=arrays["frames"], d_eye=float(meta.get("d_eye", 0.0)),
-                       replaced=tuple(int(i) for i in arrays["replaced"]))
+                       replaced=tuple(int(i) for i in arrays["replaced"]),
+                       source=str(meta.get("source", "studio")))
 

@@ -6,7 +6,9 @@ Layout of ``<profiles>/<player>/``:
 - ``gamer_model.npz``: the gamer's AAM (facecast.aam.io.save_model);
 - ``atm_<avatar>.npz``: one ATM per enrolled avatar (kind ``facecast-atm``);
 - ``profile.npz``: ranges, key-expression parameters C_G and the manifest (kind ``facecast-profile``):
-  player, avatar ids, sha256 of the gamer model and of each avatar file the ATMs were made for.
+  player, avatar ids, sha256 of the gamer model and of each avatar file the ATMs were made for; and,
+  when enrolment learned one, the action-unit map (arrays ``au_matrix``, ``au_offset``, the unit names
+  in the manifest's ``au_units``). Profiles written before the map existed have none and still load.
 
 All files use the project's npz + JSON manifest format (facecast.aam.io). A profile is written into a
 temporary sibling directory and swapped in with renames, so a failed enrolment never touches an
@@ -28,8 +30,8 @@ import numpy as np
 from facecast.errors import DataError, ModelFileError, UsageError
 from facecast.retarget.atm import ATM
 from protocol.keys import validate_id
-from protocol.limits import ProtocolError
-from protocol.messages import Profile
+from protocol.limits import PROFILE_SCHEMA, ProtocolError
+from protocol.messages import Profile, UnitMap
 from protocol.quantize import QuantRange, Ranges
 
 PROFILE_KIND = "facecast-profile"
@@ -110,7 +112,8 @@ class PlayerProfile:
     gamer_model: the person-specific AAM (m = gamer_model.n_params); atms: avatar id -> ATM with A0 (n, m);
     ranges: Frame quantisation (m appearance parameters); key_CG: (k, m) the gamer parameters of the key
     expressions; model_hashes: "gamer_model" and "avatar:<id>" -> sha256 hex (filled in by save_profile /
-    from the avatar files); info: free JSON-able notes (fine-tune mode, k, seeds).
+    from the avatar files); info: free JSON-able notes (fine-tune mode, k, seeds); units: the action-unit
+    map (enroll.arkit) taking C_G to action-unit weights, or None (profiles made before it existed).
     """
 
     player: str
@@ -120,6 +123,7 @@ class PlayerProfile:
     key_CG: np.ndarray
     model_hashes: Mapping[str, str] = field(default_factory=dict)
     info: Mapping[str, object] = field(default_factory=dict)
+    units: UnitMap | None = None
 
     def __post_init__(self) -> None:
         try:
@@ -144,6 +148,9 @@ class PlayerProfile:
         if key.ndim != 2 or key.shape[1] != m:
             raise DataError(f"key_CG must be (k, {m}), got {key.shape}")
         key.setflags(write=False)
+        if self.units is not None and self.units.n_appearance != m:
+            raise DataError(f"the action-unit map takes {self.units.n_appearance} gamer parameters but the "
+                            f"gamer model has {m}; re-run enrolment")
         object.__setattr__(self, "key_CG", key)
         object.__setattr__(self, "atms", dict(self.atms))
         object.__setattr__(self, "model_hashes", dict(self.model_hashes))
@@ -154,10 +161,12 @@ class PlayerProfile:
         return tuple(self.atms)
 
     def to_wire(self) -> Profile:
-        """The protocol Profile message a renderer fetches on join."""
+        """The protocol Profile message a renderer fetches on join: schema 2 with the action-unit map, or
+        schema 1 (what renderers built before the map read too) for a profile without one."""
         return Profile(player=self.player, avatar_ids=self.avatar_ids,
                        atms=tuple(self.atms[a].A0 for a in self.avatar_ids), ranges=self.ranges,
-                       model_hashes=dict(self.model_hashes))
+                       model_hashes=dict(self.model_hashes), units=self.units,
+                       schema=PROFILE_SCHEMA if self.units is not None else 1)
 
     def describe(self) -> str:
         """What the profile holds, in words (for ``facecast enroll show``)."""
@@ -172,6 +181,9 @@ class PlayerProfile:
             atm = self.atms[a]
             lines.append(f"  avatar {a!r}: ATM {atm.n_avatar}x{atm.n_gamer} by {atm.method}, "
                          f"{atm.n_components} components")
+        if self.units is not None:
+            lines.append(f"  action-unit map: {len(self.units.units)} units from {m.n_params} parameters "
+                         "(ARKit-named by the bridge)")
         for k, v in sorted(self.model_hashes.items()):
             lines.append(f"  {k} sha256 {v[:16]}...")
         for k, v in sorted(self.info.items()):
@@ -207,6 +219,9 @@ def _write_into(directory: Path, profile: PlayerProfile) -> dict[str, str]:
               "key_CG": profile.key_CG}
     meta = {"player": profile.player, "avatars": list(profile.avatar_ids), "model_hashes": hashes,
             "info": dict(profile.info)}
+    if profile.units is not None:
+        arrays["au_matrix"], arrays["au_offset"] = profile.units.matrix, profile.units.offset
+        meta["au_units"] = list(profile.units.units)
     io.save_arrays(directory / PROFILE_FILE, arrays, meta, PROFILE_KIND)
     return hashes
 
@@ -285,9 +300,15 @@ def load_profile(profiles_dir: str | os.PathLike, player: str) -> PlayerProfile:
         ranges = Ranges(QuantRange(arrays["pose_lo"], arrays["pose_hi"], arrays["pose_bits"]),
                         QuantRange(arrays["app_lo"], arrays["app_hi"], arrays["app_bits"]))
         info = meta.get("info", {})
+        units = None
+        if "au_matrix" in arrays or "au_offset" in arrays or "au_units" in meta:
+            names = meta.get("au_units")
+            if "au_matrix" not in arrays or "au_offset" not in arrays or not isinstance(names, list):
+                raise DataError("its action-unit map is incomplete")
+            units = UnitMap(units=tuple(names), matrix=arrays["au_matrix"], offset=arrays["au_offset"])
         return PlayerProfile(player=player, gamer_model=gamer_model, atms=atms, ranges=ranges,
                              key_CG=arrays["key_CG"], model_hashes=dict(hashes),
-                             info=info if isinstance(info, Mapping) else {})
+                             info=info if isinstance(info, Mapping) else {}, units=units)
     except (ProtocolError, DataError, UsageError) as exc:
         if isinstance(exc, ModelFileError):
             raise

@@ -10,6 +10,14 @@ Frame layout (a msgpack array; header ints are packed in their smallest form)::
 
     [version, seq, capture_time (float64), mode index, fit_error (float32, saturating), ranges tag (uint16),
      codes (bin: quantised pose then C_G, see quantize.py), ...ignored extra fields]
+
+Profile layout (a msgpack map)::
+
+    {"v": version, "schema": 1 or 2, "avatars": [ids], "atms": [[rows, cols, float64 LE bytes], ...],
+     "ranges": {"pose": [lo, hi, bits], "appearance": [lo, hi, bits]}, "hashes": {name: hash},
+     "au": {"units": [names], "map": [rows, cols, float64 LE bytes], "offset": float64 LE bytes}}
+
+``au`` (the action-unit map, messages.UnitMap) is optional and read from schema-2 profiles only.
 """
 
 from __future__ import annotations
@@ -33,14 +41,15 @@ from .limits import (
     MAX_FRAME_FIELDS,
     MAX_MAP_LEN,
     MAX_STR_LEN,
+    MAX_UNITS,
     N_POSE,
     PROFILE_MAX_BYTES,
-    PROFILE_SCHEMA,
+    PROFILE_SCHEMAS,
     SEQ_LIMIT,
     WIRE_VERSION,
     ProtocolError,
 )
-from .messages import WIRE_MODES, Frame, Profile
+from .messages import WIRE_MODES, Frame, Profile, UnitMap
 from .quantize import QuantRange, Ranges
 
 T = TypeVar("T")
@@ -195,6 +204,11 @@ def encode_profile(profile: Profile) -> bytes:
                    "appearance": _range_fields(profile.ranges.appearance)},
         "hashes": dict(profile.model_hashes),
     }
+    if profile.units is not None:
+        u = profile.units
+        message["au"] = {"units": list(u.units),
+                         "map": [u.matrix.shape[0], u.matrix.shape[1], u.matrix.astype("<f8").tobytes()],
+                         "offset": u.offset.astype("<f8").tobytes()}
     data = _packer.pack(message)
     if len(data) > PROFILE_MAX_BYTES:
         raise ProtocolError("oversize", f"profile is {len(data)} bytes, the limit is {PROFILE_MAX_BYTES}")
@@ -235,22 +249,39 @@ def _decode_range(value: Any, what: str, max_k: int) -> QuantRange:
     return QuantRange(lo, hi, bits)
 
 
+def _decode_units(value: Any) -> UnitMap:
+    if not isinstance(value, dict):
+        raise ProtocolError("type", "the action-unit map must be a map")
+    units = value.get("units")
+    if not isinstance(units, list) or not all(isinstance(u, str) for u in units):
+        raise ProtocolError("type", "action units must be a list of names")
+    entry = value.get("map")
+    if not isinstance(entry, list) or len(entry) < 3:
+        raise ProtocolError("type", "the action-unit map must be [rows, cols, data]")
+    rows = _int(entry[0], "action-unit map rows", 1, MAX_UNITS + 1)
+    cols = _int(entry[1], "action-unit map cols", 1, MAX_ATM_DIM + 1)
+    matrix = _f8(entry[2], rows * cols, "action-unit map").reshape(rows, cols)
+    offset = _f8(value.get("offset"), rows, "action-unit offset")
+    return UnitMap(units=tuple(units), matrix=matrix, offset=offset)
+
+
 def decode_profile(payload: bytes, player: str) -> Profile:
-    """msgpack bytes -> Profile of ``player`` (the id from the key the payload came on).
+    """msgpack bytes -> Profile of ``player`` (the id from the key the payload came on). Schema 1 and
+    2 profiles are read; a schema-2 profile may carry the action-unit map.
 
     Raises ProtocolError(reason) like ``decode_frame``, plus "id" for a bad player or avatar id.
     """
     validate_id(player, "player")
     data = _as_bytes(payload, PROFILE_MAX_BYTES)
-    obj = _unpack(data, max_bin=8 * MAX_ATM_DIM * MAX_ATM_DIM, max_array=MAX_AVATARS,
+    obj = _unpack(data, max_bin=8 * MAX_ATM_DIM * MAX_ATM_DIM, max_array=max(MAX_AVATARS, MAX_UNITS),
                   max_map=MAX_MAP_LEN, max_str=MAX_STR_LEN)
     if not isinstance(obj, dict):
         raise ProtocolError("type", f"a profile is a map, got {type(obj).__name__}")
     _depth(obj, MAX_DEPTH)
     _version(obj.get("v"))
     schema = _field(obj, "schema", int)
-    if schema != PROFILE_SCHEMA:
-        raise ProtocolError("version", f"profile schema {schema}, this build reads {PROFILE_SCHEMA}")
+    if schema not in PROFILE_SCHEMAS:
+        raise ProtocolError("version", f"profile schema {schema}, this build reads {PROFILE_SCHEMAS}")
     avatars = _field(obj, "avatars", list)
     if not all(isinstance(a, str) for a in avatars):
         raise ProtocolError("type", "avatar ids must be strings")
@@ -269,8 +300,9 @@ def decode_profile(payload: bytes, player: str) -> Profile:
     hashes = obj.get("hashes", {})
     if not isinstance(hashes, dict) or not all(isinstance(v, str) for v in hashes.values()):
         raise ProtocolError("type", "hashes must map strings to strings")
+    units = _decode_units(obj["au"]) if schema >= 2 and "au" in obj else None
     return Profile(player=player, avatar_ids=tuple(avatars), atms=tuple(atms), ranges=ranges,
-                   model_hashes=hashes, schema=schema)
+                   model_hashes=hashes, schema=schema, units=units)
 
 
 # --- rejections --------------------------------------------------------------------------------

@@ -3,8 +3,13 @@
 WIRE_VERSION = 1
 """Version of the Frame and Profile wire formats; a message of another version is rejected."""
 
-PROFILE_SCHEMA = 1
-"""Version of the Profile's content (its fields and their meaning), carried inside the Profile."""
+PROFILE_SCHEMA = 2
+"""Version of the Profile's content (its fields and their meaning), carried inside the Profile.
+Schema 2 adds the optional action-unit map (``Profile.units``); schema 1 profiles, which have none,
+are still read."""
+
+PROFILE_SCHEMAS = (1, 2)
+"""Profile schemas this build reads."""
 
 FRAME_BUDGET_BYTES = 64
 """Design budget for one Frame payload, header included, with up to 24 appearance parameters."""
@@ -26,6 +31,9 @@ MAX_FRAME_FIELDS = 32
 
 MAX_AVATARS = 64
 """Most avatars (hence ATMs) one Profile may name."""
+
+MAX_UNITS = 64
+"""Most action units a Profile's action-unit map may name."""
 
 MAX_ATM_DIM = 256
 """Largest number of rows (avatar parameters) or columns (gamer parameters) of one ATM."""

@@ -20,8 +20,10 @@ from .limits import (
     MAX_ATM_DIM,
     MAX_AVATARS,
     MAX_STR_LEN,
+    MAX_UNITS,
     N_POSE,
     PROFILE_SCHEMA,
+    PROFILE_SCHEMAS,
     SEQ_LIMIT,
     WIRE_VERSION,
     ProtocolError,
@@ -105,11 +107,63 @@ def _frozen_atm(a, avatar: str) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
+class UnitMap:
+    """Action-unit weights from a gamer's appearance parameters: ``w = clip(matrix @ C_G + offset, 0, 1)``.
+
+    units: (n_units,) action-unit names (ids: letters, digits, '_', '-'); matrix: (n_units, m) float64;
+    offset: (n_units,) float64. Learned at enrolment, where the true weights of the key expressions are
+    known; carried in schema-2 Profiles.
+    """
+
+    units: tuple[str, ...]
+    matrix: np.ndarray
+    offset: np.ndarray
+
+    def __post_init__(self) -> None:
+        if isinstance(self.units, str) or not isinstance(self.units, Sequence):
+            raise ProtocolError("type", "units must be a sequence of names")
+        units = tuple(validate_id(u, "action unit") for u in self.units)
+        if not 1 <= len(units) <= MAX_UNITS or len(set(units)) != len(units):
+            raise ProtocolError("value", f"an action-unit map needs 1 to {MAX_UNITS} distinct units")
+        matrix = np.array(self.matrix, dtype=np.float64, copy=True)
+        if matrix.ndim != 2 or not 1 <= matrix.shape[1] <= MAX_ATM_DIM:
+            raise ProtocolError("shape", f"the action-unit map must be (n_units, m) with 1 <= m <= "
+                                         f"{MAX_ATM_DIM}, got {matrix.shape}")
+        if not np.all(np.isfinite(matrix)):
+            raise ProtocolError("nonfinite", "the action-unit map must be finite")
+        matrix.flags.writeable = False
+        if matrix.shape[0] != len(units):
+            raise ProtocolError("shape", f"{len(units)} action units but the map has {matrix.shape[0]} rows")
+        object.__setattr__(self, "units", units)
+        object.__setattr__(self, "matrix", matrix)
+        object.__setattr__(self, "offset", _frozen_vector(self.offset, len(units), "action-unit offset"))
+
+    @property
+    def n_appearance(self) -> int:
+        """m, the number of gamer appearance parameters the map takes."""
+        return self.matrix.shape[1]
+
+    def apply(self, appearance: np.ndarray) -> np.ndarray:
+        """Weights in [0, 1] of C_G: appearance (m,) -> (n_units,), or (n, m) -> (n, n_units)."""
+        c = np.asarray(appearance, dtype=np.float64)
+        return np.clip(c @ self.matrix.T + self.offset, 0.0, 1.0)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, UnitMap):
+            return NotImplemented
+        return (self.units == other.units and np.array_equal(self.matrix, other.matrix)
+                and np.array_equal(self.offset, other.offset))
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+@dataclass(frozen=True, eq=False)
 class Profile:
     """What a renderer needs to draw a player: one ATM per avatar and the Frame quantisation.
 
     avatar_ids: (n_avatars,) ids; atms: one A0 per avatar, each (n_avatar_params, m) float64 where
-    m = ranges.n_appearance; model_hashes: name -> content hash of the models the ATMs were made for.
+    m = ranges.n_appearance; model_hashes: name -> content hash of the models the ATMs were made for;
+    units: the player's action-unit map (schema 2 only), or None.
     """
 
     player: str
@@ -119,6 +173,7 @@ class Profile:
     model_hashes: Mapping[str, str] = field(default_factory=dict)
     schema: int = PROFILE_SCHEMA
     version: int = WIRE_VERSION
+    units: UnitMap | None = None
 
     def __post_init__(self) -> None:
         validate_id(self.player, "player")
@@ -145,8 +200,17 @@ class Profile:
                     or len(v) > MAX_STR_LEN:
                 raise ProtocolError("type", "model_hashes must map short strings to short strings")
             hashes[k] = v
-        if isinstance(self.schema, bool) or not isinstance(self.schema, int) or self.schema != PROFILE_SCHEMA:
-            raise ProtocolError("version", f"profile schema {self.schema!r} is not {PROFILE_SCHEMA}")
+        if isinstance(self.schema, bool) or not isinstance(self.schema, int) \
+                or self.schema not in PROFILE_SCHEMAS:
+            raise ProtocolError("version", f"profile schema {self.schema!r} is not one of {PROFILE_SCHEMAS}")
+        if self.units is not None:
+            if not isinstance(self.units, UnitMap):
+                raise ProtocolError("type", "units must be a UnitMap or None")
+            if self.schema < 2:
+                raise ProtocolError("version", "an action-unit map needs profile schema 2")
+            if self.units.n_appearance != m:
+                raise ProtocolError("shape", f"the action-unit map takes {self.units.n_appearance} "
+                                             f"appearance parameters but the frames carry {m}")
         if self.version != WIRE_VERSION:
             raise ProtocolError("version", f"this build speaks version {WIRE_VERSION}, not {self.version}")
         object.__setattr__(self, "avatar_ids", ids)
@@ -167,6 +231,7 @@ class Profile:
         return (self.player == other.player and self.avatar_ids == other.avatar_ids
                 and all(np.array_equal(a, b) for a, b in zip(self.atms, other.atms, strict=True))
                 and self.ranges == other.ranges and dict(self.model_hashes) == dict(other.model_hashes)
-                and self.schema == other.schema and self.version == other.version)
+                and self.schema == other.schema and self.version == other.version
+                and self.units == other.units)
 
     __hash__ = None  # type: ignore[assignment]

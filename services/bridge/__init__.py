@@ -1,0 +1,1 @@
+"""Other apps' protocols (VMC over OSC), and recording and replay of sessions."""
