@@ -25,7 +25,7 @@ from facecast.geometry import PIVOT_BEHIND_FACE, Camera, euler_to_matrix
 
 from .database import STUDIO_LIGHT, frontal_camera, frontal_sample, settings_key
 
-FINE_TUNE = ("truth", "files", "none")
+FINE_TUNE = ("truth", "files", "browser", "none")
 # Most gamer appearance parameters: at 8 bits each, 24 of them fill the 64-byte Frame budget
 # (protocol.limits.FRAME_BUDGET_BYTES) together with the header and the pose.
 MAX_GAMER_PARAMS = 24
@@ -188,7 +188,7 @@ def load_or_build_generic(cache_dir: str | os.PathLike, n_identities: int = 12, 
 @dataclass(frozen=True, eq=False)
 class Localised:
     """Where the face is in one capture. landmarks2d: (n_cam, 68, 2) per camera; world: (68, 3) the 3D
-    landmarks in the rig frame; source: "fit", "truth" or "files"."""
+    landmarks in the rig frame; source: "fit", "truth", "files" or "browser"."""
 
     landmarks2d: np.ndarray
     world: np.ndarray
@@ -255,7 +255,9 @@ def triangulate(landmarks2d: np.ndarray, cameras: Sequence[Camera]) -> np.ndarra
 
 
 def pts_path(directory: Path, key: int, camera: Camera, index: int) -> Path:
-    return Path(directory) / f"key{key:02d}_{camera.name or f'cam{index}'}.pts"
+    """Camera ``index``'s landmark file of key expression ``key``: ``keyNN_cam-NAME.pts`` (its image is
+    the .png beside it; the avatar's pictures of the key expressions are ``avatar-keyNN.png``)."""
+    return Path(directory) / f"key{key:02d}_cam-{camera.name or index}.pts"
 
 
 def write_landmark_files(directory: str | os.PathLike, key: int, capture: StereoCapture,
@@ -274,8 +276,10 @@ def write_landmark_files(directory: str | os.PathLike, key: int, capture: Stereo
     return paths
 
 
-def from_files(directory: str | os.PathLike, key: int, capture: StereoCapture) -> Localised:
-    """Read the (possibly corrected) .pts files back and triangulate the 3D shape."""
+def from_files(directory: str | os.PathLike, key: int, capture: StereoCapture,
+               source: str = "files") -> Localised:
+    """Read the (possibly corrected) .pts files back and triangulate the 3D shape (``source``: who
+    corrected them, "files" or "browser")."""
     from facecast.pts import read_pts
 
     lm = []
@@ -285,7 +289,7 @@ def from_files(directory: str | os.PathLike, key: int, capture: StereoCapture) -
             raise DataError(f"{pts_path(Path(directory), key, cam, c)} must hold 68 points, not {len(pts)}")
         lm.append(pts)
     lm = np.stack(lm)
-    return Localised(landmarks2d=lm, world=triangulate(lm, capture.cameras), source="files")
+    return Localised(landmarks2d=lm, world=triangulate(lm, capture.cameras), source=source)
 
 
 # ------------------------------------------------------------------------------------ the gamer model

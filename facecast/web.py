@@ -4,6 +4,12 @@ a JSON status. A producer (the renderer, enrolment) pushes each tile's latest RG
 
 Routes: ``/`` (page), ``/stream.mjpg`` (grid as multipart MJPEG), ``/frame.jpg`` (grid now),
 ``/player/<name>.jpg`` (one tile now), ``/status.json``.
+
+A producer may also open a landmark review (``open_review``): ``/review`` is a page on which the user
+drags any landmark of each image (zoom, the point's index shown, undo, arrow-key nudges) and accepts;
+``/review/items.json`` lists the images and their points, ``/review/image/<name>.png`` is one image,
+``POST /review/points/<name>`` saves one image's points (each change, at once) and ``POST /review/accept``
+ends the review (``wait_review`` returns).
 """
 
 from __future__ import annotations
@@ -16,14 +22,16 @@ import re
 import socket
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
 
 import cv2
 import numpy as np
 
-from .errors import NetworkError, UsageError
+from .errors import FacecastError, NetworkError, UsageError
 
 log = logging.getLogger("facecast.web")
 
@@ -31,6 +39,38 @@ _BOUNDARY = "facecastframe"
 _BACKGROUND = (24, 24, 24)
 # Names go into URL paths, CSS selectors and the page as they are.
 _NAME = re.compile(r"[A-Za-z0-9_.-]+")
+
+
+# The review page's HTML, CSS and script, served as they are.
+REVIEW_PAGE = Path(__file__).with_name("landmarks.html")
+# The largest request body the review accepts (68 points as JSON take about 2 kB).
+_MAX_BODY = 1 << 20
+
+
+@dataclass(frozen=True, eq=False)
+class ReviewItem:
+    """One image to review: name (letters, digits, '_', '-', '.'), group (the row it is shown in, e.g.
+    "key 03"), label (e.g. the camera), rgb: (h, w, 3) uint8, points: (n_points, 2) float64 0-based
+    pixel-centre coordinates."""
+
+    name: str
+    group: str
+    label: str
+    rgb: np.ndarray
+    points: np.ndarray
+
+
+class _Review:
+    """A landmark review in progress: the items, their current points, and the save callback."""
+
+    def __init__(self, items: Sequence[ReviewItem], on_save: Callable[[str, np.ndarray], None]) -> None:
+        self.items = {it.name: it for it in items}
+        self.order = [it.name for it in items]
+        self.points = {it.name: np.array(it.points, dtype=np.float64) for it in items}
+        self.png: dict[str, bytes] = {}
+        self.saves = 0
+        self.accepted = False
+        self.on_save = on_save
 
 
 @dataclass
@@ -107,7 +147,7 @@ def encode_jpeg(rgb: np.ndarray, quality: int = 85) -> bytes:
     return data.tobytes()
 
 
-def _page(title: str, players: list[str], refresh_ms: int) -> str:
+def _page(title: str, players: list[str], refresh_ms: int, review: bool = False) -> str:
     tiles = "\n".join(
         f'<figure data-player="{html.escape(p)}"><img src="/player/{html.escape(p)}.jpg" '
         f'alt="{html.escape(p)}"><figcaption>{html.escape(p)}</figcaption></figure>' for p in players)
@@ -121,7 +161,8 @@ figure {{ margin: 0; }} img {{ width: 100%; display: block; }}
 <body><div id="grid">
 {tiles}
 </div>
-<p id="info">{len(players)} player(s) &middot; <a href="/stream.mjpg">MJPEG grid</a></p>
+<p id="info">{len(players)} player(s) &middot; <a href="/stream.mjpg">MJPEG grid</a>{
+    ' &middot; <a id="review" href="/review">correct the landmarks</a>' if review else ''}</p>
 <script>
 const grid = document.getElementById("grid");
 function tile(p) {{
@@ -171,6 +212,7 @@ class LiveView:
         self._stopping = threading.Event()
         self._started = time.time()
         self.streams = 0
+        self._review: _Review | None = None
         try:
             self._server = _Server((host, port), self._handler_class())
         except OSError as exc:
@@ -236,6 +278,102 @@ class LiveView:
             if self._tiles.pop(name, None) is not None:
                 self._version += 1
                 self._lock.notify_all()
+
+    def open_review(self, items: Sequence[ReviewItem], on_save: Callable[[str, np.ndarray], None]) -> None:
+        """Offer ``items`` for correction on ``/review``. ``on_save(name, points (n_points, 2))`` is called
+        (in a handler thread) with each image's points every time the user changes them; an exception it
+        raises is the user's error, shown on the page."""
+        items = list(items)
+        if not items:
+            raise UsageError("a landmark review needs at least one image")
+        for it in items:
+            self.check_name(it.name)
+            rgb = np.asarray(it.rgb)
+            pts = np.asarray(it.points, dtype=np.float64)
+            if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+                raise UsageError(f"review image {it.name!r} must be (h, w, 3) uint8 RGB, got {rgb.shape}")
+            if pts.ndim != 2 or pts.shape[1] != 2 or not np.all(np.isfinite(pts)):
+                raise UsageError(f"review points of {it.name!r} must be a finite (n, 2) array")
+        if len({it.name for it in items}) != len(items):
+            raise UsageError("review image names must be distinct")
+        with self._lock:
+            self._review = _Review(items, on_save)
+            self._version += 1
+            self._lock.notify_all()
+
+    def wait_review(self, timeout: float | None = None) -> dict[str, np.ndarray]:
+        """Block until the user accepts the review -> every image's final points (name -> (n, 2)).
+        NetworkError when the view stops first or ``timeout`` seconds pass."""
+        with self._lock:
+            review = self._review
+            if review is None:
+                raise UsageError("no landmark review is open")
+            done = self._lock.wait_for(lambda: review.accepted or self._stopping.is_set(), timeout)
+            if not review.accepted:
+                raise NetworkError("the landmark review ended before the points were accepted"
+                                   if done else f"the landmarks were not accepted within {timeout:.0f} s")
+            self._review = None
+            self._version += 1
+            return {name: review.points[name].copy() for name in review.order}
+
+    def review_status(self) -> dict:
+        """The open review as the page reads it: {"open", "accepted", "saves", "items": [...]}."""
+        with self._lock:
+            review = self._review
+            if review is None:
+                return {"open": False, "accepted": False, "saves": 0, "items": []}
+            items = [{"name": n, "group": review.items[n].group, "label": review.items[n].label,
+                      "width": int(review.items[n].rgb.shape[1]), "height": int(review.items[n].rgb.shape[0]),
+                      "points": review.points[n].tolist()} for n in review.order]
+            return {"open": True, "accepted": review.accepted, "saves": review.saves, "items": items}
+
+    def review_png(self, name: str) -> bytes | None:
+        with self._lock:
+            review = self._review
+            if review is None or name not in review.items:
+                return None
+            cached = review.png.get(name)
+            rgb = review.items[name].rgb
+        if cached is not None:
+            return cached
+        ok, data = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
+        if not ok:
+            raise ValueError("PNG encoding failed")
+        with self._lock:
+            review.png[name] = data.tobytes()
+        return data.tobytes()
+
+    def save_points(self, name: str, points: object) -> int:
+        """Take the page's new points for image ``name`` -> the number of saves so far. UsageError
+        when there is no such image or the points are not (n_points, 2) finite numbers inside it."""
+        with self._lock:
+            review = self._review
+        if review is None or name not in review.items:
+            raise UsageError(f"no image {name!r} is under review")
+        old = review.points[name]
+        try:
+            pts = np.array(points, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise UsageError("points must be a list of [x, y] numbers") from None
+        item = review.items[name]
+        h, w = item.rgb.shape[:2]
+        if pts.shape != old.shape or not np.all(np.isfinite(pts)):
+            raise UsageError(f"{name} takes {old.shape[0]} finite [x, y] points, got shape {pts.shape}")
+        if np.any(pts < -w) or np.any(pts[:, 0] > 2 * w) or np.any(pts[:, 1] > 2 * h):
+            raise UsageError(f"points of {name} must stay near its {w}x{h} image")
+        review.on_save(name, pts)
+        with self._lock:
+            review.points[name] = pts
+            review.saves += 1
+            self._lock.notify_all()
+            return review.saves
+
+    def accept_review(self) -> None:
+        with self._lock:
+            if self._review is None:
+                raise UsageError("no landmark review is open")
+            self._review.accepted = True
+            self._lock.notify_all()
 
     # --- what the handlers read ----------------------------------------------------------------
 
@@ -315,8 +453,19 @@ class LiveView:
                 path = self.path.split("?", 1)[0]
                 try:
                     if path in ("/", "/index.html"):
-                        page = _page(viewer.title, viewer.players(), viewer.refresh_ms)
+                        page = _page(viewer.title, viewer.players(), viewer.refresh_ms,
+                                     review=viewer.review_status()["open"])
                         self._send(page.encode(), "text/html; charset=utf-8")
+                    elif path == "/review":
+                        self._send(REVIEW_PAGE.read_bytes(), "text/html; charset=utf-8")
+                    elif path == "/review/items.json":
+                        self._send(json.dumps(viewer.review_status()).encode(), "application/json")
+                    elif path.startswith("/review/image/") and path.endswith(".png"):
+                        data = viewer.review_png(path[len("/review/image/"):-len(".png")])
+                        if data is None:
+                            self._send(b"no such image\n", "text/plain", HTTPStatus.NOT_FOUND)
+                        else:
+                            self._send(data, "image/png")
                     elif path == "/frame.jpg":
                         self._send(viewer.frame_jpeg()[1], "image/jpeg")
                     elif path == "/status.json":
@@ -333,6 +482,38 @@ class LiveView:
                         self._send(b"not found\n", "text/plain", HTTPStatus.NOT_FOUND)
                 except (BrokenPipeError, ConnectionResetError, TimeoutError):
                     pass  # the browser went away, or the viewer is stopping
+
+            def do_POST(self) -> None:
+                path = self.path.split("?", 1)[0]
+                try:
+                    length = int(self.headers.get("Content-Length") or 0)
+                    if not 0 <= length <= _MAX_BODY:
+                        self._json({"error": "request too large"}, HTTPStatus.REQUEST_ENTITY_TOO_LARGE)
+                        return
+                    body = self.rfile.read(length)
+                    if path.startswith("/review/points/"):
+                        try:
+                            points = json.loads(body or b"null")["points"]
+                        except (ValueError, TypeError, KeyError):
+                            self._json({"error": "expected JSON {\"points\": [[x, y], ...]}"},
+                                       HTTPStatus.BAD_REQUEST)
+                            return
+                        saves = viewer.save_points(path[len("/review/points/"):], points)
+                        self._json({"saves": saves})
+                    elif path == "/review/accept":
+                        viewer.accept_review()
+                        self._json({"accepted": True})
+                    else:
+                        self._send(b"not found\n", "text/plain", HTTPStatus.NOT_FOUND)
+                except FacecastError as exc:
+                    self._json({"error": str(exc)}, HTTPStatus.BAD_REQUEST)
+                except (BrokenPipeError, ConnectionResetError, TimeoutError):
+                    pass
+                except OSError as exc:  # the points could not be written
+                    self._json({"error": f"cannot save: {exc}"}, HTTPStatus.INTERNAL_SERVER_ERROR)
+
+            def _json(self, obj: dict, status: HTTPStatus = HTTPStatus.OK) -> None:
+                self._send(json.dumps(obj).encode(), "application/json", status)
 
             def _stream(self) -> None:
                 self.send_response(HTTPStatus.OK)

@@ -31,7 +31,9 @@ def test_enroll_avatar_gamer_show(dirs, capsys):
                  "--profiles", str(dirs["profiles"]), "--work", str(dirs["work"])] + small) == 0
     out = capsys.readouterr().out
     assert out.count("key expression ") == 6
-    assert len(list(dirs["work"].glob("key_*.png"))) == 6
+    assert len(list(dirs["work"].glob("avatar-key*.png"))) == 6
+    assert len(list((dirs["work"] / "captures").glob("key*_cam-*.png"))) == 12
+    assert (dirs["work"] / "captures" / "manifest.json").is_file()
     p = load_profile(dirs["profiles"], "p1")
     assert p.avatar_ids == ("cartoon",)
     assert p.atms["cartoon"].n_avatar == am.C_A.shape[1]

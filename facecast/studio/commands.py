@@ -88,7 +88,7 @@ def make_sheet(n_identities: int = 4, seed: int = 0, cell: int = 200, quiet: boo
     Rows: ``n_identities`` seeded human identities, then every avatar. Columns: neutral and named
     expressions seen frontally, two at three-quarter view (yaw 40 deg), neutral in profile (yaw 85 deg).
     Landmarks are drawn: visible green, occluded red. studio: a datasets.StudioModels (default: the
-    real heads, expressions and avatars).
+    real heads, expressions and avatars); its gamer, when set, gets the first row.
     """
     from .datasets import StudioModels, head_pivot, pose_about_pivot
     from .scene import Scene, render_view
@@ -111,6 +111,8 @@ def make_sheet(n_identities: int = 4, seed: int = 0, cell: int = 200, quiet: boo
         ident = head.sample_identity(np.random.default_rng([seed, 21, i]))
         rows.append((f"person {i + 1}", ident))
     rows += [(name, None) for name in avatars.AVATAR_NAMES]
+    if studio.gamer is not None:
+        rows.insert(0, (studio.gamer.name[:14], studio.gamer))
 
     label_w, header_h = 110, 34
     sheet = np.empty((header_h + cell * len(rows), label_w + cell * len(columns), 3), np.uint8)
@@ -122,7 +124,12 @@ def make_sheet(n_identities: int = 4, seed: int = 0, cell: int = 200, quiet: boo
     rng = np.random.default_rng(seed)
     with Progress(len(rows) * len(columns), "studio sheet", quiet=quiet) as bar:
         for r, (title, ident) in enumerate(rows):
-            model = head.make_head(ident) if ident is not None else avatars.make_avatar(title)
+            if ident is None:
+                model = avatars.make_avatar(title)
+            elif ident is studio.gamer:
+                model = studio.gamer
+            else:
+                model = head.make_head(ident)
             neutral = np.asarray(model.landmarks(np.zeros(n_aus)), dtype=np.float64)
             pivot = head_pivot(neutral)
             top = float(np.asarray(model.vertices(np.zeros(n_aus)))[:, 1].max())
@@ -148,7 +155,8 @@ def clip_frames(n_frames: int = 100, seed: int = 0, width: int = 320, height: in
                 landmarks: bool = False, studio=None):
     """Yield (height + 20, 3 * width, 3) uint8 RGB frames: left | centre | right views of a performance.
 
-    A seeded identity performs an expression trajectory while turning its head (yaw +-50 deg).
+    A seeded identity (or the studio's gamer, on the same trajectory) performs an expression
+    trajectory while turning its head (yaw +-50 deg).
     studio: a datasets.StudioModels (default: the real heads and expressions).
     """
     from .datasets import StudioModels, head_pivot, pose_about_pivot
@@ -158,7 +166,8 @@ def clip_frames(n_frames: int = 100, seed: int = 0, width: int = 320, height: in
     studio = studio if studio is not None else StudioModels()
     rng = np.random.default_rng([seed, 31])
     n_aus = studio.n_aus
-    model = studio.head.make_head(studio.head.sample_identity(rng))
+    identity = studio.head.sample_identity(rng)
+    model = studio.model_for(identity)
     weights = np.asarray(studio.expr.expression_trajectory(n_frames, rng), dtype=np.float64)
     pivot = head_pivot(model.landmarks(np.zeros(n_aus)))
     rig = paper_rig(width=width, height=height)
@@ -231,14 +240,17 @@ def dataset(parser: argparse.ArgumentParser):
                         help="focal length in pixels (default 1.65 x width)")
     parser.add_argument("--background", default="random", help="random, plain, gradient or cluttered")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_gamer_arguments(parser)
 
     def run(args) -> int:
-        from .datasets import DatasetOptions, write_dataset
-        opts = DatasetOptions(kind=args.kind, seed=args.seed, identities=args.identities,
+        from .datasets import DatasetOptions, StudioModels, write_dataset
+        gamer = gamer_head(args)
+        identities = args.identities or (1 if gamer is not None else 0)  # a gamer is one person
+        opts = DatasetOptions(kind=args.kind, seed=args.seed, identities=identities,
                               expressions=args.expressions, frames=args.frames, width=args.width,
                               height=args.height, angle_deg=args.angle, radius=args.radius,
                               focal_px=args.focal, background=args.background)
-        index = write_dataset(args.out, opts, quiet=args.quiet)
+        index = write_dataset(args.out, opts, quiet=args.quiet, studio=StudioModels(gamer=gamer))
         c = index["counts"]
         print(f"{args.out}: {opts.kind} dataset, {c['images']} images in {c['frames']} frames "
               f"({c['skipped_existing_frames']} frames were already there)")
@@ -254,10 +266,13 @@ def sheet(parser: argparse.ArgumentParser):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cell", type=int, default=200, help="cell size in pixels (default 200)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_gamer_arguments(parser)
 
     def run(args) -> int:
+        from .datasets import StudioModels
         _writable_parent(args.out)  # fail before minutes of rendering, not after
-        img = make_sheet(args.identities, args.seed, args.cell, quiet=args.quiet)
+        img = make_sheet(args.identities, args.seed, args.cell, quiet=args.quiet,
+                         studio=StudioModels(gamer=gamer_head(args)))
         _atomic_png(args.out, img)
         print(f"{args.out}: contact sheet {img.shape[1]}x{img.shape[0]}")
         return 0
@@ -274,11 +289,88 @@ def clip(parser: argparse.ArgumentParser):
     parser.add_argument("--height", type=int, default=240, help="height of each view (default 240)")
     parser.add_argument("--landmarks", action="store_true", help="draw the landmarks")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_gamer_arguments(parser)
 
     def run(args) -> int:
+        from .datasets import StudioModels
         path = write_clip(args.out, args.frames, args.fps, args.seed, args.width, args.height,
-                          args.landmarks, quiet=args.quiet)
+                          args.landmarks, quiet=args.quiet, studio=StudioModels(gamer=gamer_head(args)))
         print(f"{path}: {args.frames} frames, three views side by side")
         return 0
 
     return run
+
+
+# ---------------------------------------------------------------- photo-real gamers
+
+def add_gamer_arguments(parser: argparse.ArgumentParser) -> None:
+    """--gamer DIR | --photo FILE [--pts FILE]: a photo-real head instead of the seeded studio ones."""
+    parser.add_argument("--gamer", type=Path, default=None,
+                        help="a photo-real gamer folder (from 'facecast studio gamer') to render")
+    parser.add_argument("--photo", type=Path, default=None,
+                        help="a photograph to make the photo-real gamer from (instead of --gamer)")
+    parser.add_argument("--pts", type=Path, default=None,
+                        help="the photograph's 68 iBUG points (default: found by the real-face localiser)")
+
+
+def gamer_head(args):
+    """The photo-real head the arguments of add_gamer_arguments ask for, or None."""
+    from .photo import gamer_from_photo, load_head
+
+    if args.gamer is not None and args.photo is not None:
+        raise UsageError("give --gamer DIR or --photo FILE, not both")
+    if args.pts is not None and args.photo is None:
+        raise UsageError("--pts goes with --photo FILE")
+    if args.gamer is not None:
+        return load_head(args.gamer)
+    if args.photo is not None:
+        return gamer_from_photo(args.photo, args.pts, quiet=getattr(args, "quiet", False)).head
+    return None
+
+
+def gamer(parser: argparse.ArgumentParser):
+    parser.add_argument("--photo", type=Path, required=True, help="a photograph of a face, frontal")
+    parser.add_argument("--pts", type=Path, default=None,
+                        help="its 68 iBUG points (default: found by the real-face localiser)")
+    parser.add_argument("--out", type=Path, required=True, help="the gamer folder to write")
+    parser.add_argument("--localiser", default="auto", help="real-face localiser backend (default auto)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the procedural parts (default 0)")
+    parser.add_argument("--preview", action="store_true",
+                        help="also write preview.png: the head frontal, turned and with closed eyes")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    def run(args) -> int:
+        from .photo import PhotoSettings, gamer_from_photo, save_gamer
+
+        g = gamer_from_photo(args.photo, args.pts, PhotoSettings(seed=args.seed, localiser=args.localiser),
+                             quiet=args.quiet)
+        out = save_gamer(g, args.out)
+        if args.preview:
+            _atomic_png(out / "preview.png", gamer_preview(g.head))
+        print(f"{out}: photo-real gamer {g.head.name} from {args.photo} "
+              f"(landmarks: {g.landmarks_from})")
+        return 0
+
+    return run
+
+
+def gamer_preview(head, cell: int = 320) -> np.ndarray:
+    """(cell, 4 cell, 3) uint8 RGB: frontal, yaw 30, yaw -45, frontal with closed eyes and open jaw."""
+    from .datasets import head_pivot, pose_about_pivot
+    from .expressions import ACTION_UNITS
+    from .scene import Scene, render_view
+
+    z = np.zeros(head.n_aus)
+    closed = z.copy()
+    for name, v in (("eye_close_left", 1.0), ("eye_close_right", 1.0), ("jaw_open", 0.6)):
+        closed[ACTION_UNITS.index(name)] = v
+    neutral = head.landmarks(z)
+    pivot = head_pivot(neutral)
+    top = float(head.vertices(z)[:, 1].max())
+    cam = _cell_camera(neutral, top, pivot, cell)
+    rng = np.random.default_rng(0)
+    tiles = []
+    for w, yaw in ((z, 0.0), (z, 30.0), (z, -45.0), (closed, 0.0)):
+        R, t = pose_about_pivot(pivot, 0.0, np.radians(yaw), 0.0)
+        tiles.append(render_view(head, w, R, t, cam, Scene(), rng).image)
+    return np.concatenate(tiles, axis=1)

@@ -213,10 +213,12 @@ class StudioModels:
 
     head: a module like facecast.studio.head (sample_identity, make_head); expressions: one like
     facecast.studio.expressions (ACTION_UNITS, expression_trajectory, named_expressions, weights_to_dict);
-    avatars: one like facecast.studio.avatars (AVATAR_NAMES, make_avatar), imported on first use.
+    avatars: one like facecast.studio.avatars (AVATAR_NAMES, make_avatar), imported on first use;
+    gamer: a ready head (a photo-real HeadModel, facecast.studio.photo) that stands in for every
+    identity, or None for the seeded heads.
     """
 
-    def __init__(self, head=None, expressions=None, avatars=None):
+    def __init__(self, head=None, expressions=None, avatars=None, gamer=None):
         if head is None:
             from . import head
         if expressions is None:
@@ -224,6 +226,7 @@ class StudioModels:
         self.head = head
         self.expr = expressions
         self._avatars = avatars
+        self.gamer = gamer
         self.n_aus = len(expressions.ACTION_UNITS)
         self._named = None
 
@@ -242,6 +245,10 @@ class StudioModels:
 
     def pivot(self, model) -> np.ndarray:
         return head_pivot(model.landmarks(np.zeros(self.n_aus)))
+
+    def model_for(self, identity):
+        """The head of a seeded identity, or the gamer when there is one."""
+        return self.gamer if self.gamer is not None else self.head.make_head(identity)
 
 
 def plan(options: DatasetOptions, studio: StudioModels) -> list[FrameSpec]:
@@ -351,7 +358,7 @@ def _prepare_dir(out: Path) -> None:
                          "choose a writable directory") from exc
 
 
-def _check_index(out: Path, options: DatasetOptions) -> None:
+def _check_index(out: Path, options: DatasetOptions, gamer: str | None = None) -> None:
     index = out / INDEX_NAME
     if not index.exists():
         return
@@ -359,9 +366,11 @@ def _check_index(out: Path, options: DatasetOptions) -> None:
         old = json.loads(index.read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise UsageError(f"{index} is unreadable ({exc}); delete it or choose another --out") from exc
-    if not isinstance(old, dict) or old.get("options") != _to_jsonable(options.to_dict()):
+    if (not isinstance(old, dict) or old.get("options") != _to_jsonable(options.to_dict())
+            or old.get("gamer") != gamer):
         raise UsageError(f"{out} already holds a different dataset ({old.get('kind')!r}, seed "
-                         f"{old.get('seed')!r}); choose another --out or delete it")
+                         f"{old.get('seed')!r}, gamer {old.get('gamer')!r}); choose another --out or "
+                         "delete it")
 
 
 def _frame_complete(out: Path, spec: FrameSpec) -> bool:
@@ -420,18 +429,21 @@ def write_dataset(out: str | os.PathLike, options: DatasetOptions, quiet: bool =
     """
     out = Path(out)
     _prepare_dir(out)
-    _check_index(out, options)
-    _clean_temporaries(out)
     studio = studio if studio is not None else StudioModels()
+    gamer = studio.gamer.name if studio.gamer is not None else None
+    _check_index(out, options, gamer)
+    _clean_temporaries(out)
     n_ident = options.identities if options.kind in ("learning", "multiview") else 1
     identities = [studio.head.sample_identity(identity_rng(options.kind, options.seed, i))
                   for i in range(n_ident)]
+    if studio.gamer is not None:
+        identities = [studio.gamer.identity] * n_ident
     models: dict[int, tuple[object, np.ndarray]] = {}
 
     def model_of(i: int):
         if i not in models:
             models.clear()  # frames come grouped by identity; keep one head at a time
-            m = studio.head.make_head(identities[i])
+            m = studio.model_for(identities[i])
             models[i] = (m, studio.pivot(m))
         return models[i]
 
@@ -442,8 +454,12 @@ def write_dataset(out: str | os.PathLike, options: DatasetOptions, quiet: bool =
              "counts": {"frames": len(frames), "images": len(files), "identities": n_ident,
                         "views": sorted({s.view for f in frames for s in f.shots})},
              "action_units": list(studio.expr.ACTION_UNITS), "files": files}
+    if gamer is not None:
+        index["gamer"] = gamer
     _atomic_json(out / INDEX_NAME, index)
     id_meta = [identity_dict(ident) for ident in identities]
+    if gamer is not None:
+        id_meta = [{**m, "gamer": gamer} for m in id_meta]
     skipped = 0
     with Progress(len(frames), f"studio dataset {options.kind}", quiet=quiet) as bar:
         for spec in frames:

@@ -78,6 +78,10 @@ _SPREAD = {  # standard deviation of each ratio parameter across people
 }
 
 
+SPREAD: dict[str, float] = dict(_SPREAD)
+"""The standard deviation of each ratio parameter of Identity across people."""
+
+
 def sample_identity(rng: np.random.Generator) -> Identity:
     """A random plausible adult. Every draw comes from ``rng``."""
     seed = int(rng.integers(0, 2**31 - 1))
@@ -1215,14 +1219,15 @@ def _texel_geometry(g: _Grid, pos: np.ndarray, shape: _Shape, weld: np.ndarray) 
                           dist_mouth=dist([margin(g.idx_up, g.r_mouth, *g.c_mouth)], mouth_box))
 
 
-def make_head(identity: Identity, density: float = 1.0) -> HeadModel:
+def make_head(identity: Identity, density: float = 1.0, style: Style | None = None) -> HeadModel:
     """The head of ``identity`` (deterministic: the same identity gives the same arrays).
 
-    density scales the grid resolution (1.0: 6,172 vertices; the vertex count grows as density squared).
+    density scales the grid resolution (1.0: 6,172 vertices; the vertex count grows as density squared);
+    style: the albedo's colours and marks (default: the identity's, human_style).
     """
     lay = _layout_from_identity(identity)
-    return _build(lay, human_style(identity), f"human-{identity.seed}", density, identity.seed, identity,
-                  template=_Layout())
+    style = human_style(identity) if style is None else style
+    return _build(lay, style, f"human-{identity.seed}", density, identity.seed, identity, template=_Layout())
 
 
 def make_custom_head(name: str, layout_overrides: dict, style: Style, density: float, seed: int) -> HeadModel:
