@@ -1,6 +1,24 @@
-# facecast on one host: a zenoh router, the analyzer on the gamer's machine, a headless renderer.
-# `docker compose up` streams the studio's synthetic gamer; for real webcams see the analyzer's
-# commented devices and command below.
+# facecast on one host: a zenoh router, a one-shot enrolment, the analyzer on the gamer's machine
+# and a headless renderer. `docker compose up` enrols the studio's synthetic gamer into the shared
+# volume (once; later starts find it there), then streams it: the live page is on
+# http://localhost:8080. For real webcams see the analyzer's commented devices and command below.
+#
+# The enrolment's sizes can be shrunk for a quick try (the defaults are full size):
+#   FACECAST_ENROL_K=8 FACECAST_ENROL_HDB_FRAMES=80 FACECAST_ENROL_BUDGET=0 docker compose up
+
+x-facecast: &facecast
+  image: facecast:latest
+  build:
+    context: .
+    dockerfile: Dockerfile
+  volumes:
+    - facecast-data:/data
+  environment:
+    OPENBLAS_NUM_THREADS: "1"
+    FACECAST_AVATARS: /data/avatars
+    FACECAST_PROFILES: /data/profiles
+    FACECAST_CACHE: /data/cache
+
 services:
   router:
     image: eclipse/zenoh:1.10.2
@@ -8,15 +26,28 @@ services:
     command: ["--no-multicast-scouting", "--listen", "tcp/0.0.0.0:7447"]
     ports:
       - "7447:7447"
+    healthcheck:
+      test: ["CMD-SHELL", "nc -z 127.0.0.1 7447"]
+      interval: 2s
+      timeout: 2s
+      retries: 15
+
+  enroll:
+    <<: *facecast
+    restart: "no"
+    command: ["enroll", "gamer", "--player", "gamer", "--synthetic", "--avatars", "cartoon",
+              "--avatars-dir", "/data/avatars", "--profiles", "/data/profiles", "--cache", "/data/cache",
+              "--k", "${FACECAST_ENROL_K:-28}", "--hdb-frames", "${FACECAST_ENROL_HDB_FRAMES:-4000}",
+              "--budget", "${FACECAST_ENROL_BUDGET:-6000}", "--if-missing", "--quiet"]
 
   analyzer:
-    build:
-      context: .
-      dockerfile: services/analyzer/Dockerfile
+    <<: *facecast
+    restart: unless-stopped
     depends_on:
-      - router
-    volumes:
-      - facecast-data:/data
+      router:
+        condition: service_healthy
+      enroll:
+        condition: service_completed_successfully
     command: ["analyzer", "--connect", "tcp/router:7447", "--session", "lobby",
               "--player", "gamer", "--synthetic", "--profiles", "/data/profiles"]
     # Real webcams: pass the two cameras through and name them.
@@ -28,17 +59,23 @@ services:
     #           "--profiles", "/data/profiles"]
 
   renderer:
-    build:
-      context: .
-      dockerfile: services/renderer/Dockerfile
+    <<: *facecast
+    restart: unless-stopped
     depends_on:
-      - router
+      router:
+        condition: service_healthy
+      enroll:
+        condition: service_completed_successfully
     ports:
       - "8080:8080"
-    volumes:
-      - facecast-data:/data
     command: ["renderer", "--connect", "tcp/router:7447", "--session", "lobby",
-              "--http", "0.0.0.0:8080", "--out", "/data/renderer"]
+              "--avatars-dir", "/data/avatars", "--http", "0.0.0.0:8080"]
+    healthcheck:
+      test: ["CMD", "python", "-c",
+             "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8080/status.json', timeout=2)"]
+      interval: 5s
+      timeout: 3s
+      retries: 12
 
 volumes:
   facecast-data:

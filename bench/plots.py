@@ -54,3 +54,28 @@ def plot_ced(panels: Mapping[str, Mapping[str, Sequence[float]]], path, xs=None,
                         "folder exists and is writable") from None
     return path
 
+
+
+def plot_series(panels: Mapping[str, tuple[Sequence[float], Mapping[str, Sequence[float]]]], path,
+                xlabel: str = "time (min)", panel_size: tuple[int, int] = (640, 300)) -> Path:
+    """Time series stacked in panels, one per entry of ``panels`` ({title: (times, {label: values})}),
+    each ``panel_size`` (W, H) pixels, sharing the time axis; written as a PNG at ``path``."""
+    path = Path(path)
+    w, h = panel_size
+    fig = Figure(figsize=(w / DPI, h * max(len(panels), 1) / DPI), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(max(len(panels), 1), 1, sharex=True, squeeze=False)[:, 0]
+    for ax, (title, (times, curves)) in zip(axes, panels.items(), strict=False):
+        for label, values in curves.items():
+            ax.plot(np.asarray(times, dtype=np.float64), np.asarray(values, dtype=np.float64), label=label)
+        ax.set_ylabel(title)
+        ax.grid(True, alpha=0.3)
+        if len(curves) > 1:
+            ax.legend(loc="upper left")
+    axes[-1].set_xlabel(xlabel)
+    try:
+        fig.savefig(path, dpi=DPI, format="png")
+    except OSError as exc:
+        raise DataError(f"could not write the plot to {path} ({exc.strerror or exc}); check the folder "
+                        "exists and is writable") from None
+    return path

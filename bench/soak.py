@@ -1,16 +1,21 @@
 """`facecast bench soak`: a long run of K players through one router into one renderer.
 
-Reports the renderer's resident-memory slope (least squares over once-a-second samples, after a
-warm-up), frames dropped between sending and drawing, and the largest staleness of what was
-drawn, as JSON.
+Samples the renderer process once a second: resident memory, open file handles, threads, frames
+drawn and the staleness of what was drawn. Reports each resource's slope (least squares after a
+warm-up, per minute), frames dropped between sending and drawing, and staleness percentiles per
+minute, as JSON; ``--plot`` draws the series as a PNG. A slope that is not ~0 is a leak to find.
 """
 
 from __future__ import annotations
 
+import os
+import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from bench import emit
 from facecast.cliargs import parse_size
@@ -18,62 +23,167 @@ from facecast.errors import UsageError
 
 from .stream import renderer_service, start_world, stop_world
 
+WARMUP_S = 10.0
+
 
 def resident_mb() -> float:
     """This process's resident set size in MiB (Linux /proc)."""
     with open("/proc/self/statm") as f:
         pages = int(f.read().split()[1])
-    import os
-
     return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def memory_slope(times_s: np.ndarray, rss_mb: np.ndarray) -> float:
-    """Least-squares slope of RSS over time, MiB per minute."""
-    if len(times_s) < 2:
+def open_files() -> int:
+    """File handles this process holds (Linux /proc)."""
+    return len(os.listdir("/proc/self/fd"))
+
+
+def os_threads() -> int:
+    """Threads of this process, native ones included (Linux /proc)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("Threads:"):
+                return int(line.split()[1])
+    return threading.active_count()
+
+
+def memory_slope(times_s: np.ndarray, values: np.ndarray) -> float:
+    """Least-squares slope of ``values`` over ``times_s`` (seconds), per minute; 0 for < 2 samples."""
+    times_s, values = np.asarray(times_s, dtype=np.float64), np.asarray(values, dtype=np.float64)
+    if len(times_s) < 2 or np.ptp(times_s) == 0:
         return 0.0
-    slope = np.polyfit(times_s, rss_mb, 1)[0]
-    return float(slope * 60.0)
+    return float(np.polyfit(times_s, values, 1)[0] * 60.0)
+
+
+def steady_slope(times_s, values, warmup_s: float = WARMUP_S) -> float:
+    """:func:`memory_slope` over the samples after ``warmup_s`` (or the second half of a run shorter
+    than twice the warm-up): start-up allocations are not a leak."""
+    t = np.asarray(times_s, dtype=np.float64)
+    if t.size == 0:
+        return 0.0
+    keep = t >= min(warmup_s, t.max() / 2)
+    return memory_slope(t[keep], np.asarray(values, dtype=np.float64)[keep])
+
+
+@dataclass
+class Samples:
+    """Once-a-second samples of the renderer process (times in seconds from the start)."""
+
+    t: list[float] = field(default_factory=list)
+    rss_mb: list[float] = field(default_factory=list)
+    files: list[int] = field(default_factory=list)
+    threads: list[int] = field(default_factory=list)
+    drawn: list[int] = field(default_factory=list)
+
+    def take(self, t: float, drawn: int) -> None:
+        self.t.append(t)
+        self.rss_mb.append(resident_mb())
+        self.files.append(open_files())
+        self.threads.append(os_threads())
+        self.drawn.append(drawn)
+
+
+STALENESS_BIN_MS = 1.0  # staleness histograms: 1 ms bins up to 10 s, the last bin holds the rest
+STALENESS_BINS = 10_000
+
+
+class StalenessHistogram:
+    """Staleness of drawn images, per minute of the run, in fixed 1 ms bins: a soak must not grow
+    its own memory with the number of draws it measures."""
+
+    def __init__(self) -> None:
+        self.minutes: dict[int, np.ndarray] = {}
+
+    def add(self, t_s: float, staleness_s: float) -> None:
+        counts = self.minutes.setdefault(int(t_s // 60), np.zeros(STALENESS_BINS, dtype=np.int64))
+        counts[min(max(int(staleness_s * 1000.0 / STALENESS_BIN_MS), 0), STALENESS_BINS - 1)] += 1
+
+    @staticmethod
+    def summary(counts: np.ndarray) -> dict:
+        """draws and p50/p99/max staleness (ms, upper bin edges) of a histogram."""
+        n = int(counts.sum())
+        if n == 0:
+            return {"drawn": 0, "p50_ms": None, "p99_ms": None, "max_ms": None}
+        cum = np.cumsum(counts)
+        edge = lambda i: float((i + 1) * STALENESS_BIN_MS)  # noqa: E731
+        return {"drawn": n, "p50_ms": edge(int(np.searchsorted(cum, 0.5 * n))),
+                "p99_ms": edge(int(np.searchsorted(cum, 0.99 * n))),
+                "max_ms": edge(int(np.flatnonzero(counts)[-1]))}
+
+    def total(self) -> dict:
+        if not self.minutes:
+            return self.summary(np.zeros(STALENESS_BINS, dtype=np.int64))
+        return self.summary(np.sum(list(self.minutes.values()), axis=0))
+
+    def by_minute(self) -> list[dict]:
+        return [{"minute": m, **self.summary(c)} for m, c in sorted(self.minutes.items())]
 
 
 def run_soak(minutes: float, players: int, rate: float, size: tuple[int, int], seed: int,
-             warmup_s: float = 10.0) -> dict:
+             warmup_s: float = WARMUP_S, quiet: bool = False) -> tuple[dict, Samples]:
     seconds = minutes * 60.0
     world = start_world(players, rate, seconds, seed)
-    samples_t, samples_rss = [], []
-    staleness_max = 0.0
+    samples = Samples()
+    stale = StalenessHistogram()
     drawn = 0
     try:
         with renderer_service(world, size) as service:
             world.go.set()
             start = time.monotonic()
             next_sample = start
+            bar = tqdm(total=int(seconds), desc="soak", unit="s", disable=quiet, leave=False)
             while time.monotonic() - start < seconds + 0.5:
                 for d in service.step():
                     drawn += 1
-                    staleness_max = max(staleness_max, d.drawn_at - d.capture_time)
+                    stale.add(time.monotonic() - start, d.drawn_at - d.capture_time)
                 now = time.monotonic()
                 if now >= next_sample:
-                    samples_t.append(now - start)
-                    samples_rss.append(resident_mb())
+                    samples.take(now - start, drawn)
                     next_sample += 1.0
+                    bar.n = min(int(now - start), int(seconds))
+                    bar.refresh()
                 time.sleep(0.002)
+            bar.close()
             stats = service.stats()
     finally:
         stop_world(world)
-    t = np.array(samples_t)
-    rss = np.array(samples_rss)
-    keep = t >= min(warmup_s, t.max() / 2 if t.size else 0)
+    t = np.array(samples.t)
+    rss = np.array(samples.rss_mb)
     sent = int(world.sent.value)
     received = int(stats["counts"]["frames"])
-    return {"minutes": minutes, "players": players, "rate_hz": rate,
-            "rss_mb_start": float(rss[keep][0]) if keep.any() else None,
-            "rss_mb_end": float(rss[-1]) if rss.size else None,
-            "rss_slope_mb_per_min": memory_slope(t[keep], rss[keep]),
-            "frames_sent": sent, "frames_received": received,
-            "frames_dropped": max(sent - received, 0) + int(stats["inbox"]["dropped"]),
-            "staleness_max_ms": staleness_max * 1000.0, "drawn": drawn,
-            "playout": stats["playout"], "rejected": stats["rejected"]}
+    total = stale.total()
+    result = {
+        "minutes": minutes, "players": players, "rate_hz": rate, "size": list(size),
+        "rss_mb_start": float(rss[t >= min(warmup_s, t.max() / 2)][0]) if rss.size else None,
+        "rss_mb_end": float(rss[-1]) if rss.size else None,
+        "rss_slope_mb_per_min": steady_slope(t, rss, warmup_s),
+        "files_start": samples.files[0] if samples.files else None,
+        "files_end": samples.files[-1] if samples.files else None,
+        "files_slope_per_min": steady_slope(t, samples.files, warmup_s),
+        "threads_start": samples.threads[0] if samples.threads else None,
+        "threads_end": samples.threads[-1] if samples.threads else None,
+        "threads_slope_per_min": steady_slope(t, samples.threads, warmup_s),
+        "frames_sent": sent, "frames_received": received,
+        "frames_dropped": max(sent - received, 0) + int(stats["inbox"]["dropped"]),
+        "delivered_fraction": received / sent if sent else None,
+        "drawn": drawn,
+        "staleness_p50_ms": total["p50_ms"], "staleness_p99_ms": total["p99_ms"],
+        "staleness_max_ms": total["max_ms"],
+        "staleness_by_minute": stale.by_minute(),
+        "playout": stats["playout"], "rejected": stats["rejected"],
+    }
+    return result, samples
+
+
+def plot_soak(samples: Samples, path: Path) -> Path:
+    from .plots import plot_series
+
+    minutes = np.asarray(samples.t) / 60.0
+    drawn_rate = np.diff(np.asarray(samples.drawn, dtype=np.float64), prepend=0.0)
+    return plot_series({"RSS (MiB)": (minutes, {"resident": samples.rss_mb}),
+                        "handles, threads": (minutes, {"open files": samples.files,
+                                                       "threads": samples.threads}),
+                        "draws per second": (minutes, {"drawn": drawn_rate})}, path)
 
 
 def soak(parser):
@@ -83,12 +193,17 @@ def soak(parser):
     parser.add_argument("--size", default="320x240", help="avatar image size WxH")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, default=None, help="write the figures here too")
+    parser.add_argument("--plot", type=Path, default=None,
+                        help="PNG of memory, file handles, threads and draws over time")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
     def run(args) -> int:
         size = parse_size(args.size, example="320x240")
         if args.minutes <= 0 or not 1 <= args.players <= 64 or args.rate <= 0:
             raise UsageError("--minutes and --rate must be positive, --players 1..64")
-        result = run_soak(args.minutes, args.players, args.rate, size, args.seed)
+        result, samples = run_soak(args.minutes, args.players, args.rate, size, args.seed, quiet=args.quiet)
+        if args.plot is not None:
+            result["plot"] = str(plot_soak(samples, args.plot))
         emit(result, args.json)
         return 0
 

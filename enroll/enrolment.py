@@ -151,6 +151,22 @@ def fit_atm(CG: np.ndarray, CA: np.ndarray, method: str = "least_squares") -> AT
     raise UsageError(f"unknown ATM method {method!r}; choose one of {', '.join(ATM_METHODS)}")
 
 
+def unit_map(CG: np.ndarray, weights: np.ndarray):
+    """The player's action-unit map (protocol UnitMap) learned on the key expressions -> (map, ridge).
+
+    CG: (k, m) their gamer parameters; weights: (k, n_aus) the action units each key expression asks for
+    (the avatar database's), so the map, like the ATMs, calibrates the player's own way of imitating away.
+    """
+    from facecast.studio.expressions import ACTION_UNITS
+
+    from .arkit import fit_unit_map
+
+    w = np.asarray(weights, dtype=np.float64)
+    if w.ndim != 2 or w.shape[1] > len(ACTION_UNITS):
+        raise DataError(f"key-expression weights must be (k, <= {len(ACTION_UNITS)}), got {w.shape}")
+    return fit_unit_map(CG, w, ACTION_UNITS[:w.shape[1]])
+
+
 @dataclass(frozen=True, eq=False)
 class Enrolment:
     """The outcome of enrolling one player: the profile plus what it was made from."""
@@ -223,20 +239,25 @@ def enrol_player(player: str, avatars: Sequence[AvatarModel], captures: Sequence
                  fine_tune: str = "truth", work_dir: str | os.PathLike | None = None,
                  confirm: Callable[[str], None] | None = None, method: str = "least_squares",
                  avatar_hashes: dict[str, str] | None = None, generic=None, quiet: bool = False,
-                 localiser=None) -> Enrolment:
+                 localiser=None,
+                 review: Callable[[Path, Sequence[StereoCapture]], None] | None = None) -> Enrolment:
     """Localise every key-expression capture with the generic MOAAM, fine-tune, build the gamer model,
     one ATM per avatar and the profile (not yet saved). ``generic`` overrides the cached generic model;
     ``localiser`` (a facecast.locate Localiser) overrides the one settings.localiser names.
 
     fine_tune: "truth" (synthetic gamer: landmarks replaced by the ground truth), "files" (.pts files in
-    work_dir that the user may correct; ``confirm`` is called with a prompt before they are read back) or
-    "none" (the generic fit as it is). With "truth" the generic fit still runs when settings.budget_warps
-    > 0, and its mean landmark error against the truth goes into the profile's info (budget 0 skips it).
+    work_dir that the user may correct; ``confirm`` is called with a prompt before they are read back),
+    "browser" (the same .pts files, corrected on a page: ``review(work_dir, captures)`` returns once the
+    user accepted them) or "none" (the generic fit as it is). With "truth" the generic fit still runs when
+    settings.budget_warps > 0, and its mean landmark error against the truth goes into the profile's info
+    (budget 0 skips it).
     """
     if fine_tune not in FINE_TUNE:
         raise UsageError(f"--fine-tune must be one of {', '.join(FINE_TUNE)}, got {fine_tune!r}")
-    if fine_tune == "files" and work_dir is None:
-        raise UsageError("--fine-tune files needs a work directory for the .pts files")
+    if fine_tune in ("files", "browser") and work_dir is None:
+        raise UsageError(f"--fine-tune {fine_tune} needs a work directory for the .pts files")
+    if fine_tune == "browser" and review is None:
+        raise UsageError("--fine-tune browser needs the correction page: give --http HOST:PORT")
     k = avatars[0].k
     if len(captures) != k:
         raise DataError(f"{len(captures)} captures for {k} key expressions")
@@ -262,10 +283,12 @@ def enrol_player(player: str, avatars: Sequence[AvatarModel], captures: Sequence
     else:
         for i, (cap, loc) in enumerate(zip(captures, fitted, strict=True)):
             write_landmark_files(work_dir, i, cap, loc)
-        if confirm is not None:
+        if fine_tune == "browser":
+            review(Path(work_dir), captures)
+        elif confirm is not None:
             confirm(f"correct the landmarks in {work_dir} (key*.pts, with the pictures next to them), "
                     "then press Enter")
-        located = tuple(from_files(work_dir, i, cap) for i, cap in enumerate(captures))
+        located = tuple(from_files(work_dir, i, cap, source=fine_tune) for i, cap in enumerate(captures))
     gdb = build_gamer_database(captures, located, variance=settings.variance,
                                shape_weight=settings.shape_weight)
     atms = {am.name: fit_atm(gdb.C_G, am.C_A, method) for am in avatars}
@@ -279,8 +302,10 @@ def enrol_player(player: str, avatars: Sequence[AvatarModel], captures: Sequence
         px = [np.mean(np.linalg.norm(f.landmarks2d - c.truth_landmarks2d, axis=-1))
               for f, c in zip(fitted, captures, strict=True)]
         info["generic_fit_px"] = round(float(np.mean(px)), 3)
+    units, ridge = unit_map(gdb.C_G, avatars[0].weights)
+    info["au_map_ridge"] = ridge
     profile = PlayerProfile(player=player, gamer_model=gdb.model, atms=atms, ranges=make_ranges(gdb.C_G),
-                            key_CG=gdb.C_G, model_hashes=hashes, info=info)
+                            key_CG=gdb.C_G, model_hashes=hashes, info=info, units=units)
     return Enrolment(profile=profile, database=gdb, captures=tuple(captures), located=located, fitted=fitted)
 
 

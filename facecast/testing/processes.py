@@ -8,7 +8,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 KEEP_LINES = 500  # lines of each stream kept per child; older ones are dropped
 TAIL_LINES = 40  # lines of each stream shown when a child fails
@@ -27,13 +27,16 @@ class Child:
     """A child process whose stdout and stderr are read line by line by two threads into bounded
     buffers (the last ``keep`` lines of each), so that a chatty child never blocks on a full pipe.
 
-    ``stop`` (or the end of a ``with`` block) asks it to terminate, waits, then kills it.
+    ``stop`` (or the end of a ``with`` block) asks it to terminate, waits, then kills it. ``env``: the
+    child's whole environment (default: this process's).
     """
 
-    def __init__(self, argv: Sequence[str], keep: int = KEEP_LINES) -> None:
+    def __init__(self, argv: Sequence[str], keep: int = KEEP_LINES,
+                 env: Mapping[str, str] | None = None) -> None:
         self.argv = [str(a) for a in argv]
         self.proc = subprocess.Popen(self.argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                     encoding="utf-8", errors="replace")
+                                     encoding="utf-8", errors="replace",
+                                     env=None if env is None else dict(env))
         self._lines = {"stdout": deque(maxlen=keep), "stderr": deque(maxlen=keep)}
         self._changed = threading.Condition()
         self._readers = [threading.Thread(target=self._drain, args=(name, stream), daemon=True,
@@ -79,14 +82,16 @@ class Child:
                 parts.append(f"--- {name} (last {len(kept)} lines) ---\n" + "".join(kept).rstrip("\n"))
         return "\n".join(parts)
 
-    def wait_for_line(self, text: str, timeout: float = 30.0) -> str:
-        """The first kept stdout line that contains ``text``, waiting up to ``timeout`` s for it.
-        Raises ChildFailed (with the output) if the child exits or the time runs out first."""
+    def wait_for_line(self, text: str, timeout: float = 30.0, stream: str = "stdout") -> str:
+        """The first kept line of ``stream`` ("stdout" or "stderr") that contains ``text``, waiting up
+        to ``timeout`` s for it. Raises ChildFailed (with the output) if the child exits or the time
+        runs out first."""
+        reader = self._readers[0 if stream == "stdout" else 1]
         deadline = time.monotonic() + timeout
         with self._changed:
             while True:
-                stdout_done = not self._readers[0].is_alive()  # before the scan: no last line missed
-                for line in self._lines["stdout"]:
+                stdout_done = not reader.is_alive()  # before the scan: no last line missed
+                for line in self._lines[stream]:
                     if text in line:
                         return line
                 left = deadline - time.monotonic()
@@ -133,9 +138,9 @@ class Child:
         self.stop()
 
 
-def facecast_child(*args: str, keep: int = KEEP_LINES) -> Child:
+def facecast_child(*args: str, keep: int = KEEP_LINES, env: Mapping[str, str] | None = None) -> Child:
     """``facecast ARGS...`` in a child process with drained output."""
-    return Child(facecast_argv(*args), keep=keep)
+    return Child(facecast_argv(*args), keep=keep, env=env)
 
 
 def start_router(endpoint: str | None, *args: str, timeout: float = 30.0) -> Child:

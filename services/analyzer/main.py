@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import signal
@@ -84,9 +85,13 @@ def analyzer(parser):
     src.add_argument("--synthetic", action="store_true",
                      help="the studio's synthetic gamer performing a scripted sequence")
     parser.add_argument("--rig", type=Path, default=None, help="rig file from `facecast calibrate`")
-    parser.add_argument("--frames", type=int, default=None, help="stop after this many frames")
+    parser.add_argument("--frames", type=int, default=None,
+                        help="stop after this many frames (without it the synthetic gamer loops its "
+                             "10 s performance until stopped)")
     parser.add_argument("--fps", type=float, default=25.0, help="synthetic/video frame rate")
     parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic performance")
+    parser.add_argument("--gamer", type=Path, default=None,
+                        help="with --synthetic: a photo-real gamer folder (facecast studio gamer) performs")
     parser.add_argument("--record", type=Path, default=None,
                         help="write views.mp4 (fitted landmarks) and analyzer.jsonl here")
     parser.add_argument("--stats", type=Path, default=None, help="write final stats JSON here")
@@ -99,6 +104,7 @@ def analyzer(parser):
         from enroll.profile import default_profiles_dir, load_profile
         from protocol.keys import validate_id
         from protocol.limits import ProtocolError
+        from services.connect import open_session_waiting
         from services.zenoh_bus import ZenohBus, zenoh_config
 
         from .service import AnalyzerService
@@ -117,11 +123,18 @@ def analyzer(parser):
         stop = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
-        conf = zenoh_config(connect=connect_endpoints(args.connect), mode="client",
-                            user=args.user, password=args.password, connect_timeout=None)
+        endpoints = connect_endpoints(args.connect)
+        session = open_session_waiting(
+            lambda timeout: zenoh_config(connect=endpoints, mode="client", user=args.user,
+                                         password=args.password, connect_timeout=timeout),
+            stop, "analyzer", endpoints)
+        if session is None:
+            source.close()
+            print("analyzer stopped before a router answered", flush=True)
+            return 0
         recorder = Recorder(args.record, args.fps) if args.record else None
         try:
-            with source, ZenohBus.open(conf) as bus:
+            with source, contextlib.closing(ZenohBus(session, owns_session=True)) as bus:
                 service = AnalyzerService(bus, args.session, args.player, profile, cameras, rng,
                                           localiser=localiser)
                 print(f"analyzer: player {args.player!r} in session {args.session!r}, "
@@ -188,9 +201,16 @@ def _source(args, rng):
 
         cameras = load_rig(args.rig).cameras if args.rig else stereo_cameras()
         head, style = synthetic_gamer(0)
+        if getattr(args, "gamer", None) is not None:
+            from facecast.studio.photo import load_head
+
+            head = load_head(args.gamer)
+        # without --frames the 10 s script loops until the analyzer is stopped, so a deployment
+        # keeps streaming
         n = args.frames or int(10 * args.fps)
         script = default_script(n, np.random.default_rng([args.seed, 1]), fps=args.fps)
-        return SyntheticGamerSource(head, script, cameras, rng, style=style, realtime=True), cameras
+        return SyntheticGamerSource(head, script, cameras, rng, style=style, realtime=True,
+                                    loop=args.frames is None), cameras
     if args.rig is None:
         raise UsageError("real cameras need their calibration: pass --rig rig.json "
                          "(made by `facecast calibrate`)")

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -51,11 +51,12 @@ class SyntheticGamerSource:
 
     style: an enroll GamerStyle (how this gamer imitates), or None to perform the weights as they
     are; realtime: pace the frames at the script's fps (as a webcam would) instead of as fast as
-    rendering goes.
+    rendering goes; loop: perform the script forwards, then backwards, and so on until the consumer
+    stops (a continuous performance with no jump at the turns; capture indices keep counting).
     """
 
     def __init__(self, head, script: Script, cameras: Sequence[Camera], rng: np.random.Generator,
-                 style=None, realtime: bool = False, noise_sigma: float = 1.0):
+                 style=None, realtime: bool = False, noise_sigma: float = 1.0, loop: bool = False):
         from enroll.database import STUDIO_LIGHT
         from facecast.geometry import PIVOT_BEHIND_FACE
         from facecast.studio.scene import Scene
@@ -66,6 +67,7 @@ class SyntheticGamerSource:
         self.rng = rng
         self.style = style
         self.realtime = realtime
+        self.loop = loop
         self.scene = Scene(light=STUDIO_LIGHT, noise_sigma=noise_sigma)
         n_aus = script.weights.shape[1]
         self._pivot = (np.asarray(head.landmarks(np.zeros(n_aus))).mean(axis=0)
@@ -90,14 +92,25 @@ class SyntheticGamerSource:
         return Capture(images=tuple(v.image for v in views), capture_time=time.time(), index=i,
                        truth=truth)
 
+    def script_frame(self, i: int) -> int:
+        """The script frame performed at capture ``i``: i itself, or ping-pong when looping."""
+        n = self.script.n_frames
+        if not self.loop or n < 2:
+            return min(i, n - 1)
+        j = i % (2 * n - 2)
+        return j if j < n else 2 * n - 2 - j
+
     def __iter__(self) -> Iterator[Capture]:
         start = time.monotonic()
-        for i in range(self.script.n_frames):
+        i = 0
+        while self.loop or i < self.script.n_frames:
             if self.realtime:
                 delay = start + i / self.script.fps - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
-            yield self.capture(i)
+            capture = self.capture(self.script_frame(i))
+            yield capture if capture.index == i else replace(capture, index=i)
+            i += 1
 
     def close(self) -> None:
         pass

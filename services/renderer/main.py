@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import signal
@@ -58,18 +59,24 @@ class VideoOutputs:
 
 @dataclass(frozen=True)
 class RunOptions:
+    """fps: the rate of the video files and of redraws between frames; idle_exit: stop after
+    this long with nobody drawn (once someone was); max_wait: longest sleep between passes (s)."""
+
     fps: float = 25.0
     duration: float | None = None
-    idle_exit: float | None = None  # stop after this long with nobody drawn (once someone was)
+    idle_exit: float | None = None
+    max_wait: float = 0.05
 
 
 def run_renderer(service: RendererService, options: RunOptions, stop: threading.Event,
-                 sinks=()) -> dict:
-    """Draw at ``options.fps`` until ``stop``, the duration, or the idle limit; returns stats."""
-    period = 1.0 / options.fps
+                 sinks=(), on_pass=None) -> dict:
+    """Draw as frames come due until ``stop``, the duration, or the idle limit; returns stats.
+
+    Between passes the loop sleeps until the next frame is due or new frames arrive, whichever
+    is first (at most ``max_wait`` s, so ``stop`` is seen). ``on_pass`` (optional) is called
+    with each non-empty pass's Drawn list after the sinks."""
     start = time.monotonic()
     last_drawn = None
-    next_tick = start
     while not stop.is_set():
         now = time.monotonic()
         if options.duration is not None and now - start >= options.duration:
@@ -80,16 +87,15 @@ def run_renderer(service: RendererService, options: RunOptions, stop: threading.
                 sink(d)
         if drawn:
             last_drawn = now
+            if on_pass is not None:
+                on_pass(drawn)
         elif (options.idle_exit is not None and last_drawn is not None
               and now - last_drawn > options.idle_exit):
             log.info("nobody to draw for %.1f s, stopping", options.idle_exit)
             break
-        next_tick += period
-        delay = next_tick - time.monotonic()
-        if delay > 0:
-            stop.wait(delay)
-        else:
-            next_tick = time.monotonic()
+        pause = min(service.next_wake() - service.clock(), options.max_wait)
+        if pause > 0:
+            service.wait(pause)
     return service.stats()
 
 
@@ -103,8 +109,15 @@ def renderer(parser):
     parser.add_argument("--out", type=Path, default=None, help="write <player>.mp4 files here")
     parser.add_argument("--png", action="store_true", help="also write a PNG sequence per player")
     parser.add_argument("--http", default=None, help="serve a live page on HOST:PORT")
-    parser.add_argument("--fps", type=float, default=25.0, help="render rate")
-    parser.add_argument("--size", default="800x600", help="avatar image size WxH")
+    parser.add_argument("--fps", type=float, default=25.0,
+                        help="video rate, and the rate of redraws between frames (players are "
+                             "drawn as their frames come due)")
+    parser.add_argument("--size", default="800x600", help="each player's tile size WxH")
+    parser.add_argument("--layout", choices=("grid", "per-player"), default="grid",
+                        help="the live page: one grid of every player's tile, labelled with its "
+                             "fps, latency and playout delay (grid), or one image per player")
+    parser.add_argument("--delay", default="auto",
+                        help="playout delay in ms, or auto (adapted to each player's jitter)")
     parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     parser.add_argument("--idle-exit", type=float, default=None,
                         help="stop when nobody was drawn for this many seconds")
@@ -113,12 +126,14 @@ def renderer(parser):
 
     def run(args) -> int:
         from enroll.avatar import avatar_dir, default_avatars_dir, load_avatar
+        from services.connect import open_session_waiting
         from services.zenoh_bus import ZenohBus, zenoh_config
 
-        from .draw import AvatarDrawer
+        from .grid import GridDrawer
 
         if args.fps <= 0:
             raise UsageError("--fps must be positive")
+        playout = _playout_config(args.delay)
         width, height = parse_size(args.size)
         avatars_root = args.avatars_dir or default_avatars_dir()
         avatars = {}
@@ -132,9 +147,9 @@ def renderer(parser):
         stop = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
-        config = RendererConfig(session=args.session, player=args.player, avatar=args.avatar)
-        conf = zenoh_config(connect=connect_endpoints(args.connect), mode="client",
-                            user=args.user, password=args.password, connect_timeout=None)
+        config = RendererConfig(session=args.session, player=args.player, avatar=args.avatar,
+                                playout=playout, redraw_interval=1.0 / args.fps, keep_newest=3)
+        endpoints = connect_endpoints(args.connect)
         sinks = []
         closers = []
         if args.out is not None:
@@ -146,21 +161,34 @@ def renderer(parser):
             sinks.append(flog.write)
             closers.append(flog.close)
         viewer = None
+        drawer = GridDrawer(width, height)
+        for model in avatars.values():
+            drawer.warm(model)
         if args.http:
             from .http_view import Viewer
 
             host, port = parse_host_port(args.http)
-            viewer = Viewer(host, port, title=f"facecast · {args.session}").start()
-            sinks.append(lambda d: viewer.update(d.player, d.rgb))
+            viewer = Viewer(host, port, title=f"facecast · {args.session}",
+                            tile=(width, height)).start()
             closers.append(viewer.stop)
             print(f"live view on {viewer.url}", flush=True)
         try:
-            with ZenohBus.open(conf) as bus:
-                service = RendererService(bus, config, avatars, AvatarDrawer(width, height))
+            session = open_session_waiting(
+                lambda timeout: zenoh_config(connect=endpoints, mode="client", user=args.user,
+                                             password=args.password, connect_timeout=timeout),
+                stop, "renderer", endpoints)
+            if session is None:
+                print("renderer stopped before a router answered", flush=True)
+                return 0
+            with contextlib.closing(ZenohBus(session, owns_session=True)) as bus:
+                service = RendererService(bus, config, avatars, drawer)
+                on_pass = None
+                if viewer is not None:
+                    on_pass = _live_view_feed(viewer, service, drawer, args.layout)
                 print(f"renderer watching session {args.session!r} with avatars "
                       f"{sorted(avatars)}", flush=True)
                 stats = run_renderer(service, RunOptions(args.fps, args.duration, args.idle_exit),
-                                     stop, sinks)
+                                     stop, sinks, on_pass)
                 service.close()
         finally:
             for close in closers:
@@ -171,6 +199,44 @@ def renderer(parser):
         return 0
 
     return run
+
+
+def _playout_config(delay: str):
+    """--delay: "auto" for the adaptive delay, else milliseconds of a fixed one."""
+    from .playout import PlayoutConfig
+
+    if delay == "auto":
+        return PlayoutConfig(delay=0.02, adaptive=True)
+    try:
+        ms = float(delay)
+    except ValueError:
+        raise UsageError(f"--delay takes milliseconds or auto, got {delay!r}") from None
+    if not 0 <= ms <= 5000:
+        raise UsageError("--delay must be 0..5000 ms")
+    return PlayoutConfig(delay=ms / 1000.0)
+
+
+def _live_view_feed(viewer, service: RendererService, drawer, layout: str, every: float = 0.5,
+                    tile_rate: float = 12.0):
+    """What each pass gives the live page: the tiles drawn (each at most ``tile_rate`` times a
+    second: labelling and encoding every image would slow the drawing), each player's figures
+    (refreshed every ``every`` s) and, in the grid layout, where each tile sits in the page."""
+    last = [-float("inf")]
+    shown: dict[str, float] = {}
+
+    def feed(drawn: list[Drawn]) -> None:
+        now = time.monotonic()
+        if now - last[0] >= every:
+            last[0] = now
+            viewer.set_figures(service.stats()["players"])
+        for d in drawn:
+            if now - shown.get(d.player, -float("inf")) >= 1.0 / tile_rate:
+                shown[d.player] = now
+                viewer.update(d.player, d.rgb)
+        if layout == "grid":
+            viewer.set_layout(drawer.layout(), (drawer.width, drawer.height))
+
+    return feed
 
 
 def _jsonable(obj):

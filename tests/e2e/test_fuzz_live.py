@@ -41,15 +41,25 @@ def _run(endpoint: str, n: int, seed: int = 0) -> dict:
                                   AvatarDrawer(64, 48))
         key = frame_key("fz", "alice")
 
+        ready = threading.Event()
+
         def publish():
-            player.put(key, valid[0])  # a valid frame first: the renderer fetches the profile
-            time.sleep(1.5)
+            # valid frames first, until the renderer has the profile (it fetches it on the first one)
+            primes, deadline = 0, time.monotonic() + 60.0
+            while not ready.is_set() and time.monotonic() < deadline:
+                player.put(key, valid[0])
+                primes += 1
+                ready.wait(0.05)
             for i, payload in enumerate(frames):
                 player.put(key, payload)
                 if i % 50 == 0:
                     player.put(key, valid[i % len(valid)])
                     time.sleep(0.002)
-            sent[0] = len(frames) + len(frames) // 50 + 1
+            sent[0] = len(frames) + (len(frames) + 49) // 50 + primes
+
+        def has_profile() -> bool:
+            p = service.players.get("alice")
+            return p is not None and p.avatar is not None
 
         tracemalloc.start()
         thread = threading.Thread(target=publish, daemon=True)
@@ -57,8 +67,11 @@ def _run(endpoint: str, n: int, seed: int = 0) -> dict:
         steps = 0
         while thread.is_alive() or steps < 5:
             service.step()
+            if not ready.is_set() and has_profile():
+                ready.set()
             steps += 1
             time.sleep(0.005)
+        assert ready.is_set(), "the renderer never fetched the profile"
         inbox = service._frames.inbox
         wait_for(lambda: (service.step(), inbox.received >= sent[0])[1], timeout=10)
         service.step()
