@@ -45,12 +45,16 @@ def ced_figure(panels: Mapping[str, Mapping[str, Sequence[float]]], xs=None,
 def plot_ced(panels: Mapping[str, Mapping[str, Sequence[float]]], path, xs=None,
              panel_size: tuple[int, int] = (640, 480), **labels: str) -> Path:
     """Write :func:`ced_figure` as a PNG at ``path`` (``labels``: its xlabel/ylabel); returns the path."""
+    return _save(ced_figure(panels, xs, panel_size, **labels), path, "the CED plot")
+
+
+def _save(fig: Figure, path, what: str) -> Path:
+    """Write ``fig`` as a PNG at ``path``; DataError naming ``what`` when the file cannot be written."""
     path = Path(path)
-    fig = ced_figure(panels, xs, panel_size, **labels)
     try:
         fig.savefig(path, dpi=DPI, format="png")
     except OSError as exc:
-        raise DataError(f"could not write the CED plot to {path} ({exc.strerror or exc}); check the "
+        raise DataError(f"could not write {what} to {path} ({exc.strerror or exc}); check the "
                         "folder exists and is writable") from None
     return path
 
@@ -60,7 +64,6 @@ def plot_series(panels: Mapping[str, tuple[Sequence[float], Mapping[str, Sequenc
                 xlabel: str = "time (min)", panel_size: tuple[int, int] = (640, 300)) -> Path:
     """Time series stacked in panels, one per entry of ``panels`` ({title: (times, {label: values})}),
     each ``panel_size`` (W, H) pixels, sharing the time axis; written as a PNG at ``path``."""
-    path = Path(path)
     w, h = panel_size
     fig = Figure(figsize=(w / DPI, h * max(len(panels), 1) / DPI), dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
@@ -73,9 +76,4 @@ def plot_series(panels: Mapping[str, tuple[Sequence[float], Mapping[str, Sequenc
         if len(curves) > 1:
             ax.legend(loc="upper left")
     axes[-1].set_xlabel(xlabel)
-    try:
-        fig.savefig(path, dpi=DPI, format="png")
-    except OSError as exc:
-        raise DataError(f"could not write the plot to {path} ({exc.strerror or exc}); check the folder "
-                        "exists and is writable") from None
-    return path
+    return _save(fig, path, "the plot")

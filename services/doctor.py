@@ -169,6 +169,17 @@ def check_router(settings: DoctorSettings) -> Check:
     return Check("router", True, f"router {routers[0]} answers at {where}")
 
 
+def _unreadable(items: dict, load: Callable) -> list[str]:
+    """"name: why" for each of ``items`` ({name: what to load}) that ``load`` refuses."""
+    bad = []
+    for name, item in items.items():
+        try:
+            load(item)
+        except FacecastError as exc:
+            bad.append(f"{name}: {exc}")
+    return bad
+
+
 def check_avatars(settings: DoctorSettings) -> Check:
     """Enrolled avatars that load."""
     from enroll.avatar import default_avatars_dir, load_avatar
@@ -178,12 +189,7 @@ def check_avatars(settings: DoctorSettings) -> Check:
     if not dirs:
         return Check("avatars", False, f"no enrolled avatar in {root}",
                      f"facecast enroll avatar --avatar cartoon --avatars-dir {root}")
-    bad = []
-    for d in dirs:
-        try:
-            load_avatar(d)
-        except FacecastError as exc:
-            bad.append(f"{d.name}: {exc}")
+    bad = _unreadable({d.name: d for d in dirs}, load_avatar)
     if bad:
         return Check("avatars", False, f"unreadable avatars in {root}: {'; '.join(bad)}",
                      f"rebuild them with: facecast enroll avatar --avatar NAME --avatars-dir {root}")
@@ -202,12 +208,7 @@ def check_profiles(settings: DoctorSettings) -> Check:
         return Check("profiles", False, f"no enrolled player in {root}",
                      f"facecast enroll gamer --player NAME --cameras 0,2 --rig rig.json --profiles {root} "
                      "(or --synthetic for the studio's gamer)")
-    bad = []
-    for player in players:
-        try:
-            load_profile(root, player)
-        except FacecastError as exc:
-            bad.append(f"{player}: {exc}")
+    bad = _unreadable({p: p for p in players}, lambda player: load_profile(root, player))
     if bad:
         return Check("profiles", False, f"unreadable profiles in {root}: {'; '.join(bad)}",
                      f"enrol again: facecast enroll gamer --player NAME ... --profiles {root}")
