@@ -5,8 +5,9 @@ Per gamer (the plain studio gamer under "studio"; with --photo also the photogra
 under "photo"): the key expressions are rendered through the stereo pair, written to a capture folder
 and read back from it (enroll.captures), and enrolled with fine-tune none (the real-face localiser, the
 multi-view start and the generic MOAAM find the landmarks). Then a held-out performance of ``--frames``
-frames, whose yaw sweeps ``--yaw`` degrees either way, is tracked with the person-specific model and
-drives the avatar through the ATM.
+frames, whose yaw sweeps ``--yaw`` degrees either way, is tracked with the person-specific model (lost
+tracks re-initialised from the localiser's landmarks, and every CHECK_EVERY-th frame's track checked
+against them) and drives the avatar through the ATM.
 
 Figures: ``enrolment`` (the generic fits' landmark error on the captures against the truth, pixels and
 NME; the triangulated 3D shape against the studio's: point and depth error in mm), ``tracking``
@@ -174,11 +175,15 @@ def run_gamer(cfg: EnrolBench, head, style, keys, am, avatar, cameras, work: Pat
     return out
 
 
+CHECK_EVERY = 5  # with a localiser, every CHECK_EVERY-th tracked frame is checked against its landmarks
+
+
 def bench_track_settings(landmarks: bool):
-    """The tracker's settings: re-initialisations from the localiser's landmarks where there is one."""
+    """The tracker's settings: with a localiser, re-initialisations from its landmarks and a check of the
+    track against them every CHECK_EVERY frames (facecast.fit.tracker.TrackSettings.check_every)."""
     from facecast.fit.tracker import TrackSettings
 
-    return TrackSettings(generic_init="landmarks") if landmarks else TrackSettings()
+    return TrackSettings(generic_init="landmarks", check_every=CHECK_EVERY) if landmarks else TrackSettings()
 
 
 def track_performance(cfg: EnrolBench, model, perf, centres, cameras, centre,
@@ -187,7 +192,7 @@ def track_performance(cfg: EnrolBench, model, perf, centres, cameras, centre,
     from enroll.gamer import gray
     from facecast.fit.fitter import project_result
     from facecast.fit.objective import KernelTables
-    from facecast.fit.tracker import track_frame
+    from facecast.fit.tracker import check_due, track_frame
     from facecast.locate.multiview import landmarks_per_camera
     from facecast.progress import Progress
 
@@ -196,11 +201,12 @@ def track_performance(cfg: EnrolBench, model, perf, centres, cameras, centre,
     trng = np.random.default_rng([cfg.seed, 903])
     gm, gx, nme, ms, CG, reinit, prior = [], [], [], [], [], 0, None
     with Progress(len(perf), "tracking", quiet=cfg.quiet) as bar:
-        for cap, view in zip(perf, centres, strict=True):
+        for i, (cap, view) in enumerate(zip(perf, centres, strict=True)):
             find = None if localiser is None else \
                 (lambda ims=cap.images: landmarks_per_camera(ims, localiser))
             res = track_frame(model, [gray(i) for i in cap.images], list(cameras), prior, rng=trng,
-                              settings=track, tables=tables, depth=True, locate=find)
+                              settings=track, tables=tables, depth=True, locate=find,
+                              check=find is not None and check_due(track, i))
             pred = project_result(tables, res, centre)
             a, b = metrics.gte(pred, view.landmarks2d, frontal_norm(view))
             gm.append(float(a))

@@ -225,6 +225,42 @@ def test_a_real_photo_without_points_becomes_a_head_the_localiser_finds(takeo):
     assert metrics.nme(face.points, view.landmarks2d) < 0.12
 
 
+
+def test_a_wide_nosed_heads_jaw_line_lies_on_the_cheeks_not_the_nose():
+    # A photo's proportions can widen the nose past where the jaw-line search starts (takeo's do):
+    # the jaw-line points must still lie out on the face's edge, each further out than the nose wings.
+    head = make_head(Identity(seed=1, face_width=1.4, nose_width=1.4, jaw_width=1.38), density=0.6)
+    lm = head.landmarks(np.zeros(head.n_aus))
+    wing = max(abs(lm[31, 0]), abs(lm[35, 0]))
+    for k in (*range(0, 6), *range(11, 17)):
+        assert abs(lm[k, 0]) > 1.8 * wing, (k, lm[k].tolist(), wing)
+    # ... and the line runs down from the ears to the chin without doubling back.
+    assert np.all(np.diff(lm[0:9, 1]) < 0) and np.all(np.diff(lm[8:17, 1]) > 0)
+
+
+def test_a_real_photos_map_onto_the_head_does_not_fold(takeo):
+    from facecast.pts import read_pts
+    from facecast.studio.photo import PhotoMap, fit_identity
+
+    points = read_pts(takeo.with_suffix(".pts"))
+    _, head = fit_identity(points, FAST)
+    lm = head.landmarks(np.zeros(head.n_aus))
+    pmap = PhotoMap.build(lm, points)
+    # The face's frontal box in the head frame, sampled every millimetre: the map keeps its orientation
+    # (the determinant of its Jacobian one sign) and its residual under one eye distance of the photo.
+    xs = np.arange(lm[0:17, 0].min(), lm[0:17, 0].max(), 0.001)
+    ys = np.arange(lm[8, 1], lm[17:27, 1].max(), 0.001)
+    X, Y = np.meshgrid(xs, ys)
+    xy = np.stack([X.ravel(), Y.ravel()], axis=1)
+    q = pmap(xy).reshape(len(ys), len(xs), 2)
+    J = (np.gradient(q[..., 0], axis=1) * np.gradient(q[..., 1], axis=0)
+         - np.gradient(q[..., 0], axis=0) * np.gradient(q[..., 1], axis=1))
+    assert np.mean(J > 0) < 0.001, np.mean(J > 0)
+    d_eye = float(np.linalg.norm(points[42:48].mean(axis=0) - points[36:42].mean(axis=0)))
+    resid = np.linalg.norm(q - pmap.linear(xy).reshape(q.shape), axis=-1)
+    assert resid.max() < d_eye, (resid.max(), d_eye)
+
+
 @pytest.fixture(scope="module")
 def gamer_dir(gamer, photo, tmp_path_factory) -> Path:
     image, points = photo

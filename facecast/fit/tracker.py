@@ -10,6 +10,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ..errors import UsageError
 from ..geometry import Camera
 from .fitter import FitResult, FitSettings, fit_frame
 from .objective import KernelTables
@@ -24,16 +25,21 @@ class TrackSettings:
     used when the prior has one); lost_error: a mean objective above it means
     the track is lost; generic_budget: warps of the re-initialising generic fit (None: its default);
     generic_init: how that generic fit starts (``FitSettings.init``; "landmarks" takes them from
-    ``track_frame``'s ``locate``, and the coarse start where there is none); pixel_step: the tracked search
+    ``track_frame``'s ``locate``, and the coarse start where there is none); check_every, check_tol: every
+    check_every-th frame (0: never) the tracked landmarks are compared with the localiser's (``locate``);
+    where they are further off than check_tol in every camera that finds a face (the median point's
+    distance over the localiser's face height), the frame is fitted again from the localiser's landmarks
+    and that fit kept when it agrees with them better. A track can drift to a wrong pose whose error stays
+    under lost_error (on the photo-real takeo gamer, from 57° of yaw back to 8°), and only a look at the
+    image from outside the model tells. pixel_step: the tracked search
     samples every pixel_step-th reference pixel (``FitSettings.pixel_step``); scale_range: (low, high)
     bounds on the scale gene of tracked fits, relative to the model's life size (None: only the box
     around the prior). A person-specific model is life size: where one camera carries the fit (the
     face turned well towards it, the MOO -> SOO switch) the face's size in that image tells only the
     ratio of scale to depth, and a scale left free trades against depth and lands the landmarks of
-    the other cameras centimetres off. Off by default: on the photo-real takeo gamer (bench enrol, 100
-    frames sweeping yaw ±60°) a range of ±4 % put 94 % of frames within GTE_mean 0.1 against 89 % for
-    a model enrolled from true landmarks, but 66 % against 70 % for one enrolled from fitted landmarks,
-    whose shapes are wrong by more than the scale."""
+    the other cameras centimetres off. Off by default: on photo-real gamers (bench enrol, 100 frames
+    sweeping yaw ±60°, models enrolled from fitted landmarks) a range of ±4 % put 87 % of lenna's frames
+    within GTE_mean 0.1 against 81 % without, but 82 % of takeo's against 96 %."""
 
     budget_warps: int = 400
     pop_size: int = 20
@@ -46,6 +52,33 @@ class TrackSettings:
     generic_init: str = "coarse"
     pixel_step: int = 2
     scale_range: tuple[float, float] | None = None
+    check_every: int = 0
+    check_tol: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.check_every < 0 or not self.check_tol > 0:
+            raise UsageError(f"check_every must be >= 0 and check_tol > 0, got {self.check_every}, "
+                             f"{self.check_tol}")
+
+
+def check_due(settings: TrackSettings, frame: int) -> bool:
+    """Whether frame number ``frame`` (0, 1, ...) of a sequence is one whose track is checked against the
+    localiser (``settings.check_every``)."""
+    return settings.check_every > 0 and frame % settings.check_every == 0
+
+
+def disagreement(landmarks: np.ndarray, found: Sequence[np.ndarray | None]) -> float:
+    """How far fitted landmarks are from a localiser's: per camera with a face, the median point's
+    distance over the localiser's face height (its points' vertical extent), and the smallest of these
+    (inf where no camera has a face). landmarks: (n_cam, 68, 2); found: per camera (68, 2) or None."""
+    best = np.inf
+    for fit, loc in zip(np.asarray(landmarks, dtype=np.float64), found, strict=True):
+        if loc is None:
+            continue
+        loc = np.asarray(loc, dtype=np.float64)
+        height = max(float(np.ptp(loc[:, 1])), 1.0)
+        best = min(best, float(np.median(np.linalg.norm(fit - loc, axis=1))) / height)
+    return best
 
 
 SCALE_GENE = 5  # the scale's place among the pose genes [θx, θy, θz, tx, ty, s(, tz)]
@@ -63,24 +96,31 @@ def clamp_gene(box: SearchBox, gene: int, low: float, high: float) -> SearchBox:
 def track_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], prior: FitResult | None, *,
                 rng: np.random.Generator, settings: TrackSettings = TrackSettings(), mode: str = "moaam",
                 tables: KernelTables | None = None, depth: bool = False,
-                locate: Callable[[], Sequence[np.ndarray | None]] | None = None) -> FitResult:
+                locate: Callable[[], Sequence[np.ndarray | None]] | None = None,
+                check: bool = False) -> FitResult:
     """Fit one frame of a sequence. prior: the previous frame's result, or None for the first frame.
 
     Returns the tracked result, or, when its error exceeds ``settings.lost_error``, a generic fit of
     the same frame with ``reinitialised`` set and the warps of both attempts counted. ``depth``: the
     generic fits also search the depth gene (tracked fits follow the prior's genes). ``locate``: called
     only when a generic fit with ``generic_init="landmarks"`` is needed, it returns this frame's
-    landmarks, a (68, 2) pixel array or None per camera.
+    landmarks, a (68, 2) pixel array or None per camera. ``check``: this frame's track is compared with
+    ``locate``'s landmarks (see ``TrackSettings.check_every`` and :func:`check_due`); a frame fitted again
+    for it is ``reinitialised`` too.
     """
     tables = KernelTables.from_model(model) if tables is None else tables
+    located: list[list[np.ndarray | None]] = []
 
-    def generic_fit() -> FitResult:
-        fit = FitSettings(mode=mode, budget_warps=settings.generic_budget, depth=depth,
-                          init=settings.generic_init)
-        if settings.generic_init != "landmarks":
+    def found() -> list[np.ndarray | None]:  # the localiser runs at most once per frame
+        if not located:
+            located.append([None] * len(cameras) if locate is None else list(locate()))
+        return located[0]
+
+    def generic_fit(init: str = settings.generic_init) -> FitResult:
+        fit = FitSettings(mode=mode, budget_warps=settings.generic_budget, depth=depth, init=init)
+        if init != "landmarks":
             return fit_frame(model, images, cameras, rng=rng, settings=fit, tables=tables)
-        found = [None] * len(cameras) if locate is None else list(locate())
-        return fit_frame(model, images, cameras, rng=rng, settings=fit, tables=tables, landmarks=found)
+        return fit_frame(model, images, cameras, rng=rng, settings=fit, tables=tables, landmarks=found())
 
     if prior is None:
         return generic_fit()
@@ -97,7 +137,16 @@ def track_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], 
     res = fit_frame(model, images, cameras, rng=rng, settings=tracked, box=box, prior=prior, seed_sigma=sigma,
                     tables=tables)
     if res.error <= settings.lost_error:
-        return res
+        if not check or locate is None:
+            return res
+        off = disagreement(res.landmarks, found())
+        if not off > settings.check_tol or not np.isfinite(off):
+            return res
+        again = generic_fit("landmarks")
+        total = replace(res, warps=res.warps + again.warps, seconds=res.seconds + again.seconds)
+        if not (again.error <= settings.lost_error and disagreement(again.landmarks, found()) < off):
+            return total
+        return replace(again, warps=total.warps, seconds=total.seconds, reinitialised=True)
     again = generic_fit()
     if again.error >= res.error:
         return replace(res, warps=res.warps + again.warps, seconds=res.seconds + again.seconds)

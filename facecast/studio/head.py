@@ -903,6 +903,12 @@ def _contour_targets(shape: _Shape) -> np.ndarray:
     jump = np.zeros(pts.shape[:2], dtype=bool)
     jump[:, 1:] = pts[:, 1:, 2] < pts[:, :-1, 2] - 0.006       # an occluding contour was crossed
     turned = (nrm[:, 2] < np.cos(np.deg2rad(66.0))).reshape(17, -1) | (pts[..., 2] < 0.01) | jump
+    # A wide nose reaches past the rays' first samples, and its sides turn away too: the jaw line is
+    # the first turn after a frontal sample of the cheek, not on the nose.
+    on_nose = ((np.abs(pts[..., 0]) < lay.nose_hw + 0.003) & (pts[..., 1] > lay.sn_y - 0.003))
+    cheek = np.cumsum(~turned & ~on_nose, axis=1) > 0
+    turned[:, 1:] &= cheek[:, :-1]
+    turned[:, 0] = False
     k = np.where(turned.any(axis=1), np.argmax(turned, axis=1), len(dists) - 1)
     # Refine between the last frontal sample and the first turned one.
     a, b = dists[np.maximum(k - 1, 0)], dists[k]

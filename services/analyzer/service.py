@@ -79,21 +79,24 @@ class AnalyzerService:
         self._token = bus.declare_token(online_key(session, player))
         self.bytes_sent = 0
         self.frames_sent = 0
+        self.frames_tracked = 0
 
     def step(self, capture: Capture, prior):
-        from facecast.fit.tracker import track_frame
+        from facecast.fit.tracker import check_due, track_frame
 
         gray = [cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) if im.ndim == 3 else im for im in capture.images]
         locate = None
         if self.localiser is not None:
             from facecast.locate.multiview import landmarks_per_camera
 
-            def locate():  # called by the tracker only for a generic fit: first frame, lost track
+            def locate():  # called by the tracker for a generic fit (first frame, lost track) or a check
                 return landmarks_per_camera(capture.images, self.localiser)
 
+        check = locate is not None and check_due(self.track_settings, self.frames_tracked)
+        self.frames_tracked += 1
         return track_frame(self.model, gray, self.cameras, prior, rng=self.rng,
                            settings=self.track_settings, mode=self.settings.mode, tables=self.tables,
-                           depth=self.settings.depth, locate=locate)
+                           depth=self.settings.depth, locate=locate, check=check)
 
     def frame(self, seq: int, capture: Capture, result) -> Frame:
         lost = not np.isfinite(result.error) or result.error > self.settings.lost_error

@@ -99,7 +99,7 @@ def track_videos(model, videos: Sequence[Path], cameras: Sequence[Camera], out: 
     videos, are UsageErrors; a video that cannot be opened a DataError.
     """
     from facecast.fit.objective import KernelTables
-    from facecast.fit.tracker import TrackSettings, track_frame
+    from facecast.fit.tracker import TrackSettings, check_due, track_frame
 
     videos = [Path(v) for v in videos]
     if len(videos) != len(cameras):
@@ -140,7 +140,8 @@ def track_videos(model, videos: Sequence[Path], cameras: Sequence[Camera], out: 
                     gray = [cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in capture.images]
                     find = None if locate is None else (lambda ims=capture.images: locate(ims))
                     res = track_frame(model, gray, cameras, prior, rng=rng, settings=settings, mode=mode,
-                                      tables=tables, depth=True, locate=find)
+                                      tables=tables, depth=True, locate=find,
+                                      check=find is not None and check_due(settings, n))
                     lost = not np.isfinite(res.error) or res.error > settings.lost_error
                     _write_rows(lw, pw, n, res, frame_mode(res, names, lost))
                     tiles = [draw_landmarks(im, res.landmarks[k], res.visible[k], color=FITTED_RGB,
@@ -261,7 +262,9 @@ def track(parser):
                 raise DataError(f"cannot decode the video file {videos[0]} (is it a video?)")
             cameras = list(make_rig(1, width=w, height=h, names=("camera",)).cameras)
         locate = None if args.backend is None else _localiser_function(args.backend)
-        settings = TrackSettings(generic_init="landmarks") if locate is not None else TrackSettings()
+        # With a localiser the track is also checked against its landmarks every 5th frame.
+        settings = (TrackSettings(generic_init="landmarks", check_every=5) if locate is not None
+                    else TrackSettings())
         model = load_track_model(args.player, args.profiles, args.model, args.quiet)
         rng = np.random.default_rng(args.seed)
         result = track_videos(model, videos, cameras, args.out, rng, settings=settings,
