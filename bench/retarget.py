@@ -15,9 +15,13 @@ stage_errors) and ``asymmetric`` (the one-sided test expressions through the cha
 the gamer performed; the asked-for expression is read back too, as "asked"). Each variant also
 has ``expr_rel_mean``; the ATM fits are the paper's least squares and PCR and "ridge" (least squares with
 its ridge weight chosen by leave-one-out cross-validation on the key expressions, in the avatar's vertices).
-``goal_met``: every avatar within GOAL_EXPR_MEAN, GOAL_EXPR_P95 and every one-sided expression
-recognisable (GOAL_GAUGES within GOAL_AU). The picture strip shows the one-sided expressions at full
-weight, then four performance frames.
+Enrolment's follow-along performance (enroll.enrolment.follow_along_prompts, imitated with a generator
+of its own, never the held-out performance's) adds pairs to the ATMs: those variants are named
+"<fit>+follow" and the enrolment's default is one of them (``default_variant``); the paper's ATM from the
+key expressions alone is measured beside it under ``keys_only`` (its fidelity figures, stages and
+one-sided expressions). ``goal_met``: every avatar within GOAL_EXPR_MEAN, GOAL_EXPR_P95 and every
+one-sided expression recognisable (GOAL_GAUGES within GOAL_AU). The picture strip shows the one-sided
+expressions at full weight, then four performance frames.
 """
 
 from __future__ import annotations
@@ -32,6 +36,9 @@ from bench import emit
 from facecast.errors import UsageError
 
 DEFAULT_VARIANT = ("hull+units", "truth", "least_squares")
+# An ATM that also learnt from enrolment's follow-along performance is named "<method>+follow"; without
+# the suffix, the paper's ATM from the key expressions alone.
+FOLLOW = "+follow"
 ALT_SELECTOR = "maxvol"
 SELECTORS = ("hull+units", "hull", ALT_SELECTOR)  # measured side by side; the first is enrolment's
 PERF_FPS = 25.0  # the held-out performance: consecutive frames of a trajectory at this rate
@@ -49,7 +56,8 @@ class RetargetBench:
     """What to measure. avatars: names (empty = all); frames: held-out frames (consecutive, at PERF_FPS);
     fit_frames: how many of them also go through the person-specific fit; decoder_frames: a second
     performance on which the stage measurement fits its ideal decoders; avatar_variance, gamer_variance:
-    the models' kept variance (None: enrolment's defaults); strip: PNG path or None."""
+    the models' kept variance (None: enrolment's defaults); follow_frames: the enrolment's follow-along
+    performance (None: enrolment's default; 0: the key expressions alone); strip: PNG path or None."""
 
     seed: int = 0
     avatars: tuple[str, ...] = ()
@@ -62,6 +70,7 @@ class RetargetBench:
     avatar_variance: float | None = None
     gamer_variance: float | None = None
     shape_weight: float | None = None
+    follow_frames: int | None = None
     cache: Path | None = None
     strip: Path | None = None
     quiet: bool = False
@@ -323,11 +332,12 @@ def run_retarget(cfg: RetargetBench) -> dict:
     from enroll.database import default_cache_dir, load_or_build_human
     from enroll.enrolment import (
         EnrolSettings,
-        avatar_metric,
+        capture_synthetic_follow,
         capture_synthetic_keys,
         enrol_avatar,
         enrol_player,
-        fit_atm,
+        fit_player_atm,
+        follow_along_prompts,
         key_expressions,
         synthetic_gamer,
     )
@@ -350,7 +360,10 @@ def run_retarget(cfg: RetargetBench) -> dict:
         k=cfg.k, hdb_frames=cfg.hdb_frames, budget_warps=cfg.budget_warps,
         avatar_variance=base.avatar_variance if cfg.avatar_variance is None else cfg.avatar_variance,
         variance=base.variance if cfg.gamer_variance is None else cfg.gamer_variance,
-        shape_weight=base.shape_weight if cfg.shape_weight is None else cfg.shape_weight)
+        shape_weight=base.shape_weight if cfg.shape_weight is None else cfg.shape_weight,
+        follow_frames=base.follow_frames if cfg.follow_frames is None else cfg.follow_frames)
+    if settings.follow_frames < 0:
+        raise UsageError("--follow-frames must be 0 (off) or more")
     head, style = synthetic_gamer(cfg.seed)
     from enroll.enrolment import stereo_cameras
 
@@ -373,10 +386,20 @@ def run_retarget(cfg: RetargetBench) -> dict:
     asym = {**full, **{f"{name}_{ASYM_HELD_OUT:g}": ASYM_HELD_OUT * w for name, w in full.items()}}
     arng = np.random.default_rng([cfg.seed, 906])
     asym_perf, asym_shown = _perform(head, style, np.stack(list(asym.values())), cameras, arng)
+    # Enrolment's follow-along: prompts from their own stream (enroll.enrolment.FOLLOW_STREAM), imitated
+    # with a generator of its own, so the held-out performance is never trained on.
+    follow = None
+    if settings.follow_frames > 0:
+        prompts = follow_along_prompts(settings.follow_frames, settings.follow_seed)
+        follow = capture_synthetic_follow(head, style, prompts, np.random.default_rng([cfg.seed, 907]),
+                                          cameras, quiet=cfg.quiet)
+    sets = ("", FOLLOW) if follow is not None else ("",)
+    default = DEFAULT_VARIANT[:2] + (DEFAULT_VARIANT[2] + sets[-1],)
 
     out: dict = {"k": cfg.k, "hdb_frames": cfg.hdb_frames, "frames": cfg.frames, "seed": cfg.seed,
                  "fps": PERF_FPS, "window_frames": window, "avatar_variance": settings.avatar_variance,
                  "gamer_variance": settings.variance, "shape_weight": settings.shape_weight,
+                 "follow_frames": settings.follow_frames, "default_variant": "/".join(default),
                  "selectors": {}, "avatars": {}}
     hdb = load_or_build_human(cache, cfg.hdb_frames, settings.hdb_seed, variance=settings.hdb_variance)
     out["m_human"] = int(hdb.C.shape[1])
@@ -402,7 +425,7 @@ def run_retarget(cfg: RetargetBench) -> dict:
         want_fit = cfg.budget_warps > 0
         enr = enrol_player("bench", list(avatars.values()), caps, cache,
                            settings if want_fit else replace(settings, budget_warps=0), krng, "truth",
-                           quiet=cfg.quiet)
+                           quiet=cfg.quiet, follow=follow)
         dbs = {"truth": enr.database}
         if enr.fitted is not None:
             dbs["none"] = build_gamer_database(caps, enr.fitted, variance=settings.variance,
@@ -412,7 +435,9 @@ def run_retarget(cfg: RetargetBench) -> dict:
             out["selectors"][selector]["generic_fit_px"] = float(np.mean(fit_err))
         for ft, gdb in dbs.items():
             CG = np.stack([gamer_params(gdb.model, c, from_truth(c)) for c in perf])
-            gamer[(selector, ft)] = (gdb, CG)
+            CG_follow = None if follow is None else enr.follow_CG if ft == "truth" else \
+                np.stack([gamer_params(gdb.model, c, from_truth(c)) for c in follow.captures])
+            gamer[(selector, ft)] = (gdb, CG, CG_follow)
             if (selector, ft) == DEFAULT_VARIANT[:2]:
                 gamer["decoder"] = np.stack([gamer_params(gdb.model, c, from_truth(c)) for c in dec_perf])
                 gamer["asymmetric"] = np.stack([gamer_params(gdb.model, c, from_truth(c)) for c in asym_perf])
@@ -424,7 +449,7 @@ def run_retarget(cfg: RetargetBench) -> dict:
         from enroll.gamer import gray
         from facecast.fit.fitter import FitSettings, fit_frame
 
-        gdb, _ = gamer[DEFAULT_VARIANT[:2]]
+        gdb = gamer[DEFAULT_VARIANT[:2]][0]
         frng = np.random.default_rng([cfg.seed, 903])
         fit = FitSettings(mode="moaam", budget_warps=cfg.budget_warps)
         t_fit = time.perf_counter()
@@ -445,16 +470,29 @@ def run_retarget(cfg: RetargetBench) -> dict:
             for ft in ("truth", "none"):
                 if (selector, ft) not in gamer:
                     continue
-                gdb, CG = gamer[(selector, ft)]
-                for method in ATM_FITS:
-                    atm = fit_atm(gdb.C_G, am.C_A, method, avatar_metric(am))
+                gdb, CG, CG_follow = gamer[(selector, ft)]
+                for method in [m + x for x in sets for m in ATM_FITS]:
+                    atm = fit_player_atm(gdb.C_G, am, method.removesuffix(FOLLOW),
+                                         *((CG_follow, follow.prompts) if method.endswith(FOLLOW) else ()))
                     stats = _stats(_errors(am, atm, CG, V_true))
                     stats["n_components"] = atm.n_components
                     stats["ridge"] = atm.ridge
                     V_out = am.vertex_map.vertices(atm.apply(CG))
                     stats["expr_rel_mean"] = relative_error(V_out, V_shown, setup.neutral, setup.mask)
                     res["variants"][f"{selector}/{ft}/{method}"] = stats
-                    if (selector, ft, method) == DEFAULT_VARIANT:
+                    if follow is not None and (selector, ft, method) == DEFAULT_VARIANT:
+                        # the paper's ATM from the keys alone, side by side with enrolment's default
+                        CA_or = oracle_CA(avatar, am, w_shown)
+                        dec = (gamer["decoder"], oracle_CA(avatar, am, w_dec),
+                               np.stack([avatar.vertices(w) for w in w_dec]))
+                        before = fidelity(avatar, setup, V_out, V_shown, window)
+                        before["stages"] = stage_errors(am, atm, setup, V_shown, CG, CA_or, dec)
+                        before["asymmetric"] = asymmetric_report(
+                            avatar, am, atm, setup, gamer["asymmetric"],
+                            oracle_CA(avatar, am, asym_shown), asym, asym_shown)
+                        before["recognisable"] = all(v["recognisable"] for v in before["asymmetric"].values())
+                        res["keys_only"] = before
+                    if (selector, ft, method) == default:
                         res.update(stats)
                         res.update(fidelity(avatar, setup, V_out, V_shown, window))
                         dec = (gamer["decoder"], oracle_CA(avatar, am, w_dec),
@@ -488,6 +526,10 @@ def run_retarget(cfg: RetargetBench) -> dict:
         res["recognisable"] = all(v["recognisable"] for v in res["asymmetric"].values())
         res["goal_met"] = bool(res["expr_rel_mean"] <= GOAL_EXPR_MEAN and res["expr_rel_p95"] <= GOAL_EXPR_P95
                                and res["recognisable"])
+        if "keys_only" in res:
+            k_o = res["keys_only"]
+            k_o["goal_met"] = bool(k_o["expr_rel_mean"] <= GOAL_EXPR_MEAN
+                                   and k_o["expr_rel_p95"] <= GOAL_EXPR_P95 and k_o["recognisable"])
         out["avatars"][n] = res
     out["atm_apply_us"] = apply_us
     out["goal"] = {"expr_rel_mean": GOAL_EXPR_MEAN, "expr_rel_p95": GOAL_EXPR_P95, "au_abs": GOAL_AU,
@@ -553,6 +595,9 @@ def retarget(parser):
                         help="variance the gamer model keeps (default: enrolment's)")
     parser.add_argument("--shape-weight", type=float, default=None,
                         help="the gamer model's shape weight (default: enrolment's)")
+    parser.add_argument("--follow-frames", type=int, default=None,
+                        help="frames of enrolment's follow-along performance the ATMs also learn from "
+                             "(default: enrolment's; 0: the key expressions alone)")
     parser.add_argument("--cache", type=Path, default=None, help="cache directory")
     parser.add_argument("--strip", type=Path, default=None,
                         help="picture strip PNG (default: next to --json, else retarget_strip.png)")
@@ -564,7 +609,7 @@ def retarget(parser):
                             hdb_frames=args.hdb_frames, frames=args.frames, fit_frames=args.fit_frames,
                             budget_warps=args.budget, decoder_frames=args.decoder_frames,
                             avatar_variance=args.avatar_variance, gamer_variance=args.gamer_variance,
-                            shape_weight=args.shape_weight,
+                            shape_weight=args.shape_weight, follow_frames=args.follow_frames,
                             cache=args.cache, strip=strip, quiet=args.quiet)
         result = run_retarget(cfg)
         result["strip"] = str(strip)

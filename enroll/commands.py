@@ -41,6 +41,10 @@ def _settings(args):
     extra = {}
     if getattr(args, "budget", None) is not None:
         extra["budget_warps"] = args.budget
+    if getattr(args, "follow_frames", None) is not None:
+        if args.follow_frames < 0:
+            raise UsageError(f"--follow-frames must be 0 (off) or more, got {args.follow_frames}")
+        extra["follow_frames"] = args.follow_frames
     if hasattr(args, "localiser"):
         from facecast.locate import resolve
 
@@ -160,15 +164,20 @@ def _write_key_picture(am, i: int, path: Path) -> np.ndarray:
     """Draw key expression ``i`` on the avatar, write it to ``path`` and return it (RGB)."""
     import cv2
 
+    img = _key_picture(am, am.C_A[i])
+    cv2.imwrite(str(path), np.ascontiguousarray(img[..., ::-1]))
+    return img
+
+
+def _key_picture(am, C_A: np.ndarray) -> np.ndarray:
+    """The avatar at C_A (n,) drawn from the front: (256, 256, 3) RGB."""
     from facecast.gl.render import render
 
     from .database import STUDIO_LIGHT, frontal_camera
 
-    mesh = am.mesh(am.C_A[i])
+    mesh = am.mesh(C_A)
     lm_cam = frontal_camera(mesh.vertices[np.argsort(mesh.vertices[:, 2])[-400:]], 256, fill=0.5)
-    img = render(mesh, lm_cam, STUDIO_LIGHT, background=(40, 40, 40)).rgb
-    cv2.imwrite(str(path), np.ascontiguousarray(img[..., ::-1]))
-    return img
+    return render(mesh, lm_cam, STUDIO_LIGHT, background=(40, 40, 40)).rgb
 
 
 def gamer(parser):
@@ -199,6 +208,11 @@ def gamer(parser):
                         help="ATM fit: the paper's least_squares (default) or pcr, or ridge (least squares, "
                              "ridge weight by leave-one-out cross-validation on the key expressions)")
     parser.add_argument("--budget", type=int, default=None, help="generic MOAAM budget in warps per frame")
+    parser.add_argument("--follow-frames", type=int, default=None, metavar="N",
+                        help="after the key expressions, the avatar plays a short performance of N frames "
+                             "(25 fps) that the player follows; the ATMs learn from it too (default 200, "
+                             "8 s; 0: the paper's ATM from the key expressions alone). With cameras it needs "
+                             "the --http page; enrolling again from --captures uses the keys alone")
     parser.add_argument("--localiser", default=None, metavar="NAME|none",
                         help="start the generic MOAAM from this real-face localiser's landmarks (auto, "
                              "dlib, mediapipe, ...) or none: the coarse start (default mediapipe where it "
@@ -227,11 +241,14 @@ def gamer(parser):
         from facecast.studio.avatars import AVATAR_NAMES
 
         from .enrolment import (
+            FOLLOW_FPS,
             avatar_file_hashes,
+            capture_synthetic_follow,
             capture_synthetic_keys,
             describe_weights,
             enrol_player,
             ensure_avatars,
+            follow_along_prompts,
             save_enrolment,
             synthetic_gamer,
         )
@@ -271,6 +288,16 @@ def gamer(parser):
             print(f"key expression {i + 1}/{len(weights)}: {describe_weights(weights[i])}  (picture: {pic})")
 
         confirm = None
+        follow = None
+        n_follow = settings.follow_frames
+        if n_follow and args.captures is not None:
+            print("the capture folder holds the key expressions only: the ATMs learn from them alone")
+        elif n_follow and args.cameras is not None and viewer is None:
+            print("the follow-along performance plays on the --http page: without it the ATMs learn from "
+                  "the key expressions alone")
+        elif n_follow:
+            print(f"follow-along: {n_follow} frames ({n_follow / FOLLOW_FPS:.0f} s) after the key "
+                  "expressions")
         if args.captures is not None:
             from facecast.capture.rig import load_rig
 
@@ -288,8 +315,15 @@ def gamer(parser):
             if args.synthetic:
                 head, style = synthetic_gamer(args.seed)
                 captures = capture_synthetic_keys(head, style, weights, rng, on_key=show)
+                if n_follow:
+                    # its own generator: the key captures and the fits draw what they drew without it
+                    follow = capture_synthetic_follow(
+                        head, style, follow_along_prompts(n_follow, settings.follow_seed),
+                        np.random.default_rng([args.seed, 6]), quiet=args.quiet)
             else:
-                captures = _capture_cameras(args, weights, show)
+                prompts = follow_along_prompts(n_follow, settings.follow_seed) \
+                    if n_follow and viewer is not None else None
+                captures, follow = _capture_cameras(args, weights, show, avatars[0], prompts, viewer)
                 confirm = (lambda msg: input(msg + " ")) if sys.stdin.isatty() else None
             captures_dir = work / "captures"
             write_captures(captures_dir, captures, weights, "synthetic" if args.synthetic else "cameras",
@@ -305,7 +339,7 @@ def gamer(parser):
                                  captures_dir,
                                  confirm=confirm, method=args.atm,
                                  avatar_hashes=avatar_file_hashes(avatars_dir, names), quiet=args.quiet,
-                                 review=review)
+                                 review=review, follow=follow)
         if fine_tune in ("truth", "none") and enrolment.fitted is not None:
             from .captures import write_used_landmarks
 
@@ -333,11 +367,15 @@ def _enrolled(profiles: Path, player: str, avatars: list[str], avatars_dir: Path
         a in profile.atms and (avatar_dir(avatars_dir, a) / "avatar.npz").is_file() for a in avatars)
 
 
-def _capture_cameras(args, weights, show):
+def _capture_cameras(args, weights, show, am=None, prompts=None, viewer=None):
+    """The key expressions from the webcams, then, given prompts (n, n_aus) and the live page, the
+    follow-along: each prompt drawn on the avatar ``am`` and shown, and one frame taken per prompt.
+    -> (captures, FollowAlong or None)."""
     from facecast.capture.rig import load_rig
     from facecast.capture.sources import WebcamSource
     from facecast.cliargs import parse_camera_indices
 
+    from .enrolment import FollowAlong, prompted_params
     from .gamer import StereoCapture
 
     if args.rig is None:
@@ -356,7 +394,17 @@ def _capture_cameras(args, weights, show):
             cap = next(frames)
             caps.append(StereoCapture(images=tuple(cap.images),  # the sources give RGB
                                       cameras=rig.cameras))
-    return caps
+        if prompts is None or am is None or viewer is None:
+            return caps, None
+        if sys.stdin.isatty():
+            input("now follow the avatar on the page as it moves; press Enter to start ")
+        CA = prompted_params(am, prompts)
+        follow = []
+        for c in CA:
+            viewer.update("imitate", _key_picture(am, c))
+            cap = next(frames)
+            follow.append(StereoCapture(images=tuple(cap.images), cameras=rig.cameras))
+    return caps, FollowAlong(prompts=prompts, captures=tuple(follow))
 
 
 def show(parser):

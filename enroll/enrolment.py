@@ -45,6 +45,15 @@ from .gamer import (
 from .profile import AVATAR_FILE_KEY, PlayerProfile, make_ranges, save_profile, sha256_file
 
 ATM_METHODS = ("least_squares", "pcr", "ridge")
+# The follow-along performance plays at the cameras' rate. Its prompts come from their own random stream
+# (FOLLOW_STREAM with the follow seed), apart from the performances the benchmarks hold out.
+FOLLOW_FPS = 25.0
+FOLLOW_STREAM = 0x666F6C6C
+# Its pace (seconds each expression is held, and each change takes): brisker than a held-out performance,
+# so that 8 s show ~18 different expressions. On the synthetic gamer (seed 0, cartoon and ogre, 175-200
+# frames) this pace beat the trajectories' default pace in 3 of 4 cases (ATM fitted by least squares).
+FOLLOW_HOLD_S = (0.08, 0.3)
+FOLLOW_TRANSITION_S = (0.16, 0.32)
 # `facecast enroll gamer` starts the generic fits from this localiser's landmarks where it is installed: on
 # the synthetic gamer (two seeds, 12 key expressions, three key selections) its fitted landmarks were
 # closer to the truth than the coarse start's in every case, at a fifth of the time, and the retargeting
@@ -73,6 +82,10 @@ class EnrolSettings:
     # The real-face localiser (a facecast.locate backend name) whose landmarks start the generic fits
     # (init "landmarks" unless fit_init says otherwise); None: no localiser, the fitter's default start.
     localiser: str | None = None
+    # The prompted follow-along performance (FollowAlong) the ATMs also learn from: its length in frames
+    # at FOLLOW_FPS (0: the paper's ATM from the key expressions alone) and the seed of its prompts.
+    follow_frames: int = 200
+    follow_seed: int = 0
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -157,6 +170,124 @@ def fit_atm(CG: np.ndarray, CA: np.ndarray, method: str = "least_squares", metri
     raise UsageError(f"unknown ATM method {method!r}; choose one of {', '.join(ATM_METHODS)}")
 
 
+def follow_along_prompts(n_frames: int, seed: int = 0) -> np.ndarray:
+    """The follow-along performance the avatar shows and the gamer imitates: (n_frames, n_aus) weights,
+    consecutive frames at FOLLOW_FPS of a trajectory over every action unit, one-sided ones included."""
+    from facecast.studio.expressions import ACTION_UNITS, expression_trajectory
+
+    if int(n_frames) < 1:
+        raise UsageError(f"a follow-along performance needs at least one frame, got {n_frames}")
+    rng = np.random.default_rng([FOLLOW_STREAM, int(seed)])
+    return np.asarray(expression_trajectory(int(n_frames), rng, fps=FOLLOW_FPS, units=ACTION_UNITS,
+                                            hold_s=FOLLOW_HOLD_S, transition_s=FOLLOW_TRANSITION_S),
+                      dtype=np.float64)
+
+
+@dataclass(frozen=True, eq=False)
+class FollowAlong:
+    """The gamer imitating a prompted performance. prompts: (n, n_aus) what the avatar showed, frame by
+    frame; captures: n StereoCapture, the gamer's face at each prompt. The gamer model is not built from
+    them: they only add (C_G, C_A) pairs to the ATMs."""
+
+    prompts: np.ndarray
+    captures: tuple[StereoCapture, ...]
+
+    def __post_init__(self) -> None:
+        p = np.asarray(self.prompts, dtype=np.float64)
+        if p.ndim != 2 or len(p) != len(self.captures):
+            raise DataError(f"a follow-along needs one capture per prompt, got {len(self.captures)} for "
+                            f"prompts of shape {p.shape}")
+
+
+def capture_synthetic_follow(head, style: GamerStyle, prompts: np.ndarray, rng: np.random.Generator,
+                             cameras=None, quiet: bool = True) -> FollowAlong:
+    """The synthetic gamer imitating each prompt (n, n_aus) of a follow-along in front of the stereo pair."""
+    cameras = cameras or stereo_cameras()
+    caps = []
+    with Progress(len(prompts), "follow-along (imitating)", quiet=quiet) as bar:
+        for w in np.asarray(prompts, dtype=np.float64):
+            caps.append(synthetic_capture(head, imitate(style, w, rng), cameras, rng))
+            bar.advance()
+    return FollowAlong(prompts=np.array(prompts, dtype=np.float64), captures=tuple(caps))
+
+
+def prompted_params(am: AvatarModel, prompts: np.ndarray) -> np.ndarray:
+    """The avatar's C_A for expressions it was never rendered in: prompts (n, n_aus) -> (n, n_params).
+
+    The avatar's meshes are an affine function of the action units (blendshapes); that function is
+    fitted on the key expressions' meshes (the vertex map at their C_A), and each prompt's mesh taken
+    back through the vertex map by least squares (minimum norm). The vertex map reproduces the prompt's
+    mesh wherever the key expressions span its action units, and the result agrees with the keys' C_A
+    on their vertices (see row_space)."""
+    W = np.asarray(prompts, dtype=np.float64)
+    keys_w = np.asarray(am.weights, dtype=np.float64)
+    if W.ndim != 2 or W.shape[1] != keys_w.shape[1]:
+        raise DataError(f"prompts must be (n, {keys_w.shape[1]}) action-unit weights, got {W.shape}")
+    vm = am.vertex_map
+    V = vm.vertices(am.C_A).reshape(am.k, -1)
+    X = np.concatenate([np.ones((am.k, 1)), keys_w], axis=1)
+    B, *_ = np.linalg.lstsq(X, V, rcond=None)  # (1 + n_aus, 3 n_vertices)
+    target = np.concatenate([np.ones((len(W), 1)), W], axis=1) @ B - vm.mean.reshape(-1)
+    C, *_ = np.linalg.lstsq(vm.D, target.T, rcond=1e-10)  # minimum norm: no near-empty directions
+    return C.T
+
+
+def row_space(am: AvatarModel, C_A: np.ndarray) -> np.ndarray:
+    """C_A (..., n) without the directions the vertex map ignores: the same vertices, minimum norm."""
+    D = np.asarray(am.vertex_map.D, dtype=np.float64)
+    P = np.linalg.pinv(D, rcond=1e-10) @ D
+    return np.asarray(C_A, dtype=np.float64) @ P.T
+
+
+def follow_along_CG(model, follow: FollowAlong, fine_tune: str, rng: np.random.Generator,
+                    quiet: bool = True, track=None) -> tuple[np.ndarray, np.ndarray]:
+    """C_G of each follow-along frame under the gamer model -> (CG (n_kept, m), kept (n_kept,) indices).
+
+    fine_tune "truth": from the synthetic gamer's true landmarks, as the key expressions were; otherwise
+    the gamer model tracks the performance as the analyzer will, and frames where the track was lost
+    (error above the tracker's lost_error, after re-initialising) are left out. track: the tracker's
+    facecast.fit.tracker.TrackSettings (None: its defaults, the analyzer's)."""
+    from facecast.fit.objective import KernelTables
+    from facecast.fit.tracker import TrackSettings, track_frame
+
+    from .gamer import gamer_params, gray
+
+    if fine_tune == "truth":
+        CG = np.stack([gamer_params(model, c, from_truth(c)) for c in follow.captures])
+        return CG, np.arange(len(CG))
+    track = TrackSettings() if track is None else track
+    tables = KernelTables.from_model(model)
+    prior, rows, kept = None, [], []
+    with Progress(len(follow.captures), "follow-along (tracking)", quiet=quiet) as bar:
+        for i, cap in enumerate(follow.captures):
+            res = track_frame(model, [gray(im) for im in cap.images], list(cap.cameras), prior, rng=rng,
+                              settings=track, tables=tables)
+            prior = res
+            if res.error <= track.lost_error and np.all(np.isfinite(res.C)):
+                rows.append(np.asarray(res.C, dtype=np.float64))
+                kept.append(i)
+            bar.advance()
+    if not rows:
+        raise DataError("the gamer model lost the face in every follow-along frame; enrol again in better "
+                        "light, or with --follow-frames 0")
+    return np.stack(rows), np.asarray(kept)
+
+
+def fit_player_atm(CG_keys: np.ndarray, am: AvatarModel, method: str = "least_squares",
+                   CG_follow: np.ndarray | None = None, prompts: np.ndarray | None = None) -> ATM:
+    """One avatar's ATM from the key expressions (CG_keys (k, m) against am.C_A), and, when given, the
+    follow-along pairs (CG_follow (n, m) against prompted_params(am, prompts (n, n_aus))).
+
+    Without a follow-along this is the paper's ATM (fit_atm on the keys). With one, every target is taken
+    to the vertex map's row space first (row_space: the same meshes), so that the fit spends nothing on
+    directions no vertex follows, and the map is fitted on all k + n pairs at once."""
+    if CG_follow is None or prompts is None or len(CG_follow) == 0:
+        return fit_atm(CG_keys, am.C_A, method, avatar_metric(am))
+    CG = np.concatenate([np.asarray(CG_keys, dtype=np.float64), np.asarray(CG_follow, dtype=np.float64)])
+    CA = np.concatenate([row_space(am, am.C_A), prompted_params(am, prompts)])
+    return fit_atm(CG, CA, method, avatar_metric(am))
+
+
 def avatar_metric(am: AvatarModel) -> np.ndarray:
     """(n, n) D^T D of the avatar's vertex map: a C_A difference e costs e^T M e, its squared vertex error."""
     D = np.asarray(am.vertex_map.D, dtype=np.float64)
@@ -188,6 +319,8 @@ class Enrolment:
     captures: tuple[StereoCapture, ...]
     located: tuple[Localised, ...]
     fitted: tuple[Localised, ...] | None
+    follow_CG: np.ndarray | None = None  # (n, m) the follow-along frames' C_G the ATMs learnt from
+    follow_prompts: np.ndarray | None = None  # (n, n_aus) their prompts
 
 
 def synthetic_gamer(seed: int = 0):
@@ -252,10 +385,13 @@ def enrol_player(player: str, avatars: Sequence[AvatarModel], captures: Sequence
                  confirm: Callable[[str], None] | None = None, method: str = "least_squares",
                  avatar_hashes: dict[str, str] | None = None, generic=None, quiet: bool = False,
                  localiser=None,
-                 review: Callable[[Path, Sequence[StereoCapture]], None] | None = None) -> Enrolment:
+                 review: Callable[[Path, Sequence[StereoCapture]], None] | None = None,
+                 follow: FollowAlong | None = None) -> Enrolment:
     """Localise every key-expression capture with the generic MOAAM, fine-tune, build the gamer model,
     one ATM per avatar and the profile (not yet saved). ``generic`` overrides the cached generic model;
-    ``localiser`` (a facecast.locate Localiser) overrides the one settings.localiser names.
+    ``localiser`` (a facecast.locate Localiser) overrides the one settings.localiser names. ``follow``:
+    the gamer's follow-along performance (capture_synthetic_follow, or cameras); the ATMs learn from its
+    frames too (fit_player_atm), the gamer model does not; None: the key expressions alone.
 
     fine_tune: "truth" (synthetic gamer: landmarks replaced by the ground truth), "files" (.pts files in
     work_dir that the user may correct; ``confirm`` is called with a prompt before they are read back),
@@ -303,9 +439,14 @@ def enrol_player(player: str, avatars: Sequence[AvatarModel], captures: Sequence
         located = tuple(from_files(work_dir, i, cap, source=fine_tune) for i, cap in enumerate(captures))
     gdb = build_gamer_database(captures, located, variance=settings.variance,
                                shape_weight=settings.shape_weight)
-    atms = {am.name: fit_atm(gdb.C_G, am.C_A, method, avatar_metric(am)) for am in avatars}
+    CG_follow, prompts = None, None
+    if follow is not None and len(follow.captures):
+        CG_follow, kept = follow_along_CG(gdb.model, follow, fine_tune, rng, quiet)
+        prompts = np.asarray(follow.prompts, dtype=np.float64)[kept]
+    atms = {am.name: fit_player_atm(gdb.C_G, am, method, CG_follow, prompts) for am in avatars}
     hashes = {f"{AVATAR_FILE_KEY}{name}": h for name, h in (avatar_hashes or {}).items()}
-    info = {"fine_tune": fine_tune, "k": k, "atm": method, "landmarks": gdb.source}
+    info = {"fine_tune": fine_tune, "k": k, "atm": method, "landmarks": gdb.source,
+            "follow_frames": 0 if prompts is None else int(len(prompts))}
     if fitted is not None:
         info["fit_start"] = opts.get("init", "default")
         if localiser is not None:
@@ -318,7 +459,8 @@ def enrol_player(player: str, avatars: Sequence[AvatarModel], captures: Sequence
     info["au_map_ridge"] = ridge
     profile = PlayerProfile(player=player, gamer_model=gdb.model, atms=atms, ranges=make_ranges(gdb.C_G),
                             key_CG=gdb.C_G, model_hashes=hashes, info=info, units=units)
-    return Enrolment(profile=profile, database=gdb, captures=tuple(captures), located=located, fitted=fitted)
+    return Enrolment(profile=profile, database=gdb, captures=tuple(captures), located=located, fitted=fitted,
+                     follow_CG=CG_follow, follow_prompts=prompts)
 
 
 def avatar_file_hashes(avatars_dir: str | os.PathLike, names: Sequence[str]) -> dict[str, str]:

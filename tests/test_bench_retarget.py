@@ -14,18 +14,26 @@ from facecast.cli import main as cli_main
 
 def test_bench_retarget_small(tmp_path, gamer_actor, enrol_cache):
     cfg = RetargetBench(avatars=("cartoon",), k=6, hdb_frames=40, frames=4, budget_warps=0, decoder_frames=20,
-                        cache=enrol_cache,
+                        follow_frames=12, cache=enrol_cache,
                         strip=tmp_path / "strip.png", quiet=True)
     out = run_retarget(cfg)
     assert out["k"] == 6 and set(out["avatars"]) == {"cartoon"}
     r = out["avatars"]["cartoon"]
     for key in ("err_mean", "err_p95", "n_avatar", "n_gamer", "neutral", "oracle"):
         assert key in r
-    want = {f"{s}/truth/{m}" for s in ("hull+units", "hull", "maxvol")
-            for m in ("pcr", "least_squares", "ridge")}
+    want = {f"{s}/truth/{m}{f}" for s in ("hull+units", "hull", "maxvol")
+            for m in ("pcr", "least_squares", "ridge") for f in ("", "+follow")}
     assert set(r["variants"]) == want
     assert r["err_mean"] > 0.0 and 0.0 < r["err_p95"] < np.inf
-    assert r["err_mean"] == r["variants"]["hull+units/truth/least_squares"]["err_mean"]
+    # enrolment's default learns from the follow-along; the paper's keys-only ATM is measured beside it
+    assert out["follow_frames"] == 12 and out["default_variant"] == "hull+units/truth/least_squares+follow"
+    assert r["err_mean"] == r["variants"]["hull+units/truth/least_squares+follow"]["err_mean"]
+    assert r["err_mean"] != r["variants"]["hull+units/truth/least_squares"]["err_mean"]
+    before = r["keys_only"]
+    assert before["expr_rel_mean"] == r["variants"]["hull+units/truth/least_squares"]["expr_rel_mean"]
+    assert set(before) >= {"expr_rel_mean", "expr_rel_p95", "stages", "asymmetric", "au_error", "goal_met"}
+    assert before["stages"]["oracle"] == r["stages"]["oracle"]  # only the ATM differs
+    assert before["stages"]["full"] == pytest.approx(before["expr_rel_mean"])
     assert r["variants"]["hull+units/truth/least_squares"]["ridge"] == 0.0
     assert r["variants"]["hull+units/truth/ridge"]["ridge"] >= 0.0
     assert out["fps"] == 25.0 and out["window_frames"] == 25  # one second of consecutive frames

@@ -28,9 +28,11 @@ def test_enroll_avatar_gamer_show(dirs, capsys):
     assert "cartoon" in out and "wrote" in out
 
     assert main(["enroll", "gamer", "--player", "p1", "--synthetic", "--avatars", "cartoon", "--budget", "0",
+                 "--follow-frames", "10",
                  "--profiles", str(dirs["profiles"]), "--work", str(dirs["work"])] + small) == 0
     out = capsys.readouterr().out
     assert out.count("key expression ") == 6
+    assert "follow-along: 10 frames" in out
     assert len(list(dirs["work"].glob("avatar-key*.png"))) == 6
     assert len(list((dirs["work"] / "captures").glob("key*_cam-*.png"))) == 12
     assert (dirs["work"] / "captures" / "manifest.json").is_file()
@@ -38,6 +40,7 @@ def test_enroll_avatar_gamer_show(dirs, capsys):
     assert p.avatar_ids == ("cartoon",)
     assert p.atms["cartoon"].n_avatar == am.C_A.shape[1]
     assert p.model_hashes["avatar:cartoon"] and p.info["fine_tune"] == "truth"
+    assert p.info["follow_frames"] == 10  # the ATM learnt from the follow-along too
     np.testing.assert_array_equal(p.to_wire().atm("cartoon"), p.atms["cartoon"].A0)
 
     assert main(["enroll", "show", "--player", "p1", "--profiles", str(dirs["profiles"])]) == 0
@@ -65,7 +68,8 @@ def test_enroll_gamer_shows_the_key_expressions_on_a_live_page(dirs, capsys, mon
 
     monkeypatch.setattr(LiveView, "update", update_then_look)
     assert main(["enroll", "gamer", "--player", "p2", "--synthetic", "--avatars", "cartoon", "--budget",
-                 "0", "--profiles", str(dirs["profiles"]), "--work", str(dirs["work2"]),
+                 "0", "--follow-frames", "0", "--profiles", str(dirs["profiles"]), "--work",
+                 str(dirs["work2"]),
                  "--http", f"127.0.0.1:{port}"] + small) == 0
     assert f"key expressions shown on http://127.0.0.1:{port}/" in capsys.readouterr().out
     assert seen and max(seen) >= 1  # the page showed the key expression to imitate
@@ -81,3 +85,7 @@ def test_enroll_errors_are_one_line(dirs, capsys):
                  "--k", "6", "--hdb-frames", "40", "--avatars", "cartoon", "--avatars-dir",
                  str(dirs["avatars"]), "--profiles", str(dirs["profiles"])]) == 2
     assert "--rig" in capsys.readouterr().err
+    assert main(["enroll", "gamer", "--player", "p2", "--synthetic", "--follow-frames", "-1", "--cache",
+                 str(dirs["cache"]), "--k", "6", "--hdb-frames", "40", "--avatars", "cartoon",
+                 "--avatars-dir", str(dirs["avatars"]), "--profiles", str(dirs["profiles"])]) == 2
+    assert "--follow-frames must be 0 (off) or more" in capsys.readouterr().err

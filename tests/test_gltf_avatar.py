@@ -136,6 +136,7 @@ def test_enroll_avatar_from_gltf_then_gamer_by_name(tmp_path, gamer_actor, enrol
     am = load_avatar(tmp_path / "avatars" / "byo")
     assert am.k == 6
     assert main(["enroll", "gamer", "--player", "p1", "--synthetic", "--avatars", "byo", "--budget", "0",
+                 "--follow-frames", "8",
                  "--profiles", str(tmp_path / "profiles"), "--work", str(tmp_path / "work")] + small) == 0
     from enroll.profile import load_profile
 

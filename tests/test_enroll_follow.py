@@ -1,0 +1,124 @@
+"""Enrolment's follow-along performance: prompts apart from the held-out benchmark performance, the avatar's
+C_A for prompted expressions, and ATMs that learn from the follow-along pairs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from enroll.enrolment import (
+    FollowAlong,
+    capture_synthetic_follow,
+    enrol_player,
+    fit_player_atm,
+    follow_along_CG,
+    follow_along_prompts,
+    prompted_params,
+    row_space,
+)
+from enroll.gamer import from_truth, gamer_params
+from facecast.errors import DataError, UsageError
+from facecast.studio.expressions import ACTION_UNITS, expression_trajectory
+
+
+def test_follow_along_prompts_are_seeded_and_apart_from_the_held_out_performance():
+    a = follow_along_prompts(200, 0)
+    assert a.shape == (200, len(ACTION_UNITS)) and np.all((a >= 0) & (a <= 1))
+    np.testing.assert_array_equal(a, follow_along_prompts(200, 0))
+    assert not np.array_equal(a, follow_along_prompts(200, 1))
+    assert np.any(a[:, ACTION_UNITS.index("brow_raise_left")] > 0.1)  # one-sided units are prompted too
+    moving = a[np.abs(a).sum(axis=1) > 1e-6]
+    for seed in range(6):  # the benchmark's held-out performances (bench.retarget: stream [seed, 901])
+        held = np.asarray(expression_trajectory(300, np.random.default_rng([seed, 901]), fps=25.0))
+        held = held[np.abs(held).sum(axis=1) > 1e-6]
+        gap = np.min(np.abs(held[:, None, :] - moving[None, :, :]).max(axis=2))
+        assert gap > 1e-6, seed  # no moving frame of the follow-along is a held-out frame
+    with pytest.raises(UsageError):
+        follow_along_prompts(0)
+
+
+def test_prompted_params_reproduce_the_avatars_meshes(small_enrolment):
+    from enroll.avatar import studio_avatar
+
+    am = small_enrolment.cartoon
+    avatar = studio_avatar("cartoon")
+    # at the key expressions: the vertex map's own meshes
+    got = am.vertex_map.vertices(prompted_params(am, am.weights))
+    np.testing.assert_allclose(got, am.vertex_map.vertices(am.C_A), atol=1e-9)
+    # expressions no key shows but which the keys span: the avatar's own mesh of them
+    rng = np.random.default_rng(3)
+    mix = rng.dirichlet(np.ones(am.k), size=5) @ am.weights
+    want = np.stack([avatar.vertices(w) for w in mix])
+    got = am.vertex_map.vertices(prompted_params(am, mix))
+    assert np.max(np.abs(got - want)) < 1e-6 * am.d_eye
+    # without the fit the prompts' meshes would be far off: the test can tell
+    assert np.max(np.abs(am.vertex_map.vertices(am.C_A[:5]) - want)) > 1e-3 * am.d_eye
+    with pytest.raises(DataError):
+        prompted_params(am, mix[:, :3])
+
+
+def test_row_space_keeps_the_vertices_and_drops_the_rest(small_enrolment):
+    am = small_enrolment.cartoon
+    C = am.C_A + np.random.default_rng(0).normal(0.0, 1.0, am.C_A.shape)
+    R = row_space(am, C)
+    np.testing.assert_allclose(am.vertex_map.vertices(R), am.vertex_map.vertices(C), atol=1e-9)
+    assert np.all(np.linalg.norm(R, axis=1) <= np.linalg.norm(C, axis=1) + 1e-12)
+    np.testing.assert_allclose(row_space(am, R), R, atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def follow(small_enrolment):
+    head, style = small_enrolment.gamer
+    prompts = np.random.default_rng(4).dirichlet(np.ones(small_enrolment.keys.k), size=24) \
+        @ small_enrolment.keys.weights
+    return capture_synthetic_follow(head, style, prompts, np.random.default_rng([0, 907]))
+
+
+def test_the_atm_learns_from_the_follow_along(small_enrolment, follow):
+    am, enr = small_enrolment.cartoon, small_enrolment.enrolment
+    model = enr.database.model
+    CG, kept = follow_along_CG(model, follow, "truth", np.random.default_rng(0))
+    np.testing.assert_array_equal(kept, np.arange(len(follow.captures)))
+    train, test = slice(0, 16), slice(16, None)
+    keys_only = fit_player_atm(enr.database.C_G, am)
+    np.testing.assert_array_equal(keys_only.A0, enr.profile.atms["cartoon"].A0)  # the paper's ATM
+    both = fit_player_atm(enr.database.C_G, am, "least_squares", CG[train], follow.prompts[train])
+    assert both.A0.shape == keys_only.A0.shape and not np.allclose(both.A0, keys_only.A0)
+
+    def error(atm):  # vertex error on follow-along frames neither ATM learnt from
+        out = am.vertex_map.vertices(atm.apply(CG[test]))
+        return float(np.mean(np.abs(out - am.vertex_map.vertices(prompted_params(am, follow.prompts[test])))))
+
+    assert error(both) < error(keys_only)
+
+
+def test_enrol_player_with_a_follow_along(small_enrolment, follow):
+    s = small_enrolment
+    head, style = s.gamer
+    rng = np.random.default_rng([0, 5])
+    from enroll.enrolment import capture_synthetic_keys
+
+    caps = capture_synthetic_keys(head, style, s.keys.weights, rng)
+    enr = enrol_player("gamer1", [s.cartoon], caps, s.cache, s.settings, rng, "truth", quiet=True,
+                       follow=follow)
+    assert enr.profile.info["follow_frames"] == len(follow.captures) and s.profile.info["follow_frames"] == 0
+    # the gamer model is the keys' alone; the ATM is not
+    np.testing.assert_array_equal(enr.database.C_G, s.enrolment.database.C_G)
+    assert not np.allclose(enr.profile.atms["cartoon"].A0, s.profile.atms["cartoon"].A0)
+    want = np.stack([gamer_params(enr.database.model, c, from_truth(c)) for c in follow.captures])
+    np.testing.assert_allclose(enr.follow_CG, want)
+
+
+def test_follow_along_tracked_without_ground_truth(small_enrolment, follow):
+    model = small_enrolment.enrolment.database.model
+    short = FollowAlong(prompts=follow.prompts[:2], captures=follow.captures[:2])
+    from facecast.fit.tracker import TrackSettings
+
+    quick = TrackSettings(budget_warps=120, pop_size=12, generic_budget=600)
+    CG, kept = follow_along_CG(model, short, "none", np.random.default_rng(1), track=quick)
+    assert CG.shape[1] == model.n_params and len(CG) == len(kept) and set(kept) <= {0, 1}
+    truth = np.stack([gamer_params(model, short.captures[i], from_truth(short.captures[i])) for i in kept])
+    # the tracked parameters are near those of the true landmarks, well inside the model's spread
+    assert np.mean(np.abs(CG - truth)) < np.mean(np.abs(truth)) + np.mean(model.c_std)
+    with pytest.raises(DataError):
+        FollowAlong(prompts=follow.prompts[:2], captures=follow.captures[:3])
