@@ -24,8 +24,10 @@ from __future__ import annotations
 
 import logging
 import math
+import struct
 import threading
-from collections.abc import Callable
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
 
 import msgpack
@@ -185,6 +187,161 @@ def decode_frame(payload: bytes, ranges: Ranges) -> Frame:
     pose, appearance = ranges.unpack(codes)
     return Frame(seq=seq, capture_time=capture_time, pose=pose, appearance=appearance,
                  fit_error=fit_error, mode=mode)
+
+
+# A frame laid out as encode_frame writes it: fixarray of 7, version as a fixint, seq as a fixint or
+# uint8/16/32, capture time as float64, mode as a fixint, fit_error as float32, tag as a fixint or
+# uint8/16, codes as bin8. Anything else (a newer sender's extra fields, other number widths) takes
+# the general path, which also names what is wrong with a bad payload.
+_F64 = struct.Struct(">d")
+_F32 = struct.Struct(">f")
+_U16 = struct.Struct(">H")
+_U32 = struct.Struct(">I")
+_N_MODES = len(WIRE_MODES)
+
+
+def _uint(data: bytes, i: int) -> tuple[int, int]:
+    """(value, next index) of the msgpack unsigned int at data[i] in fixint/uint8/16/32 form; (-1, i)
+    for any other form."""
+    b = data[i]
+    if b < 0x80:
+        return b, i + 1
+    if b == 0xCC:
+        return data[i + 1], i + 2
+    if b == 0xCD:
+        return _U16.unpack_from(data, i + 1)[0], i + 3
+    if b == 0xCE:
+        return _U32.unpack_from(data, i + 1)[0], i + 5
+    return -1, i
+
+
+def _canonical(data: bytes, ranges: Ranges) -> tuple[int, float, int, float] | None:
+    """(seq, capture_time, mode index, fit_error) of a valid frame in encode_frame's layout whose
+    codes (the last ranges.n_bytes bytes) fit ``ranges``; None for anything else."""
+    try:
+        if data[0] != 0x90 | _N_FRAME_FIELDS or data[1] != WIRE_VERSION:
+            return None
+        seq, i = _uint(data, 2)
+        if seq < 0 or data[i] != 0xCB:
+            return None
+        capture_time = _F64.unpack_from(data, i + 1)[0]
+        mode = data[i + 9]
+        if mode >= _N_MODES or data[i + 10] != 0xCA:
+            return None
+        fit_error = _F32.unpack_from(data, i + 11)[0]
+        tag, i = _uint(data, i + 15)
+        if tag != ranges.tag or data[i] != 0xC4 or data[i + 1] != ranges.n_bytes:
+            return None
+        if i + 2 + ranges.n_bytes != len(data):
+            return None
+    except (IndexError, struct.error):
+        return None
+    if not (math.isfinite(capture_time) and math.isfinite(fit_error) and fit_error >= 0):
+        return None
+    return seq, capture_time, mode, fit_error
+
+
+class _Dequant:
+    """The dequantisation of one Ranges over its concatenated codes (pose, then C_G), as tables:
+    parameter j is ``lo[j] + (b[first[j]] + 256 * b[second[j]]) / levels[j] * span[j]`` of the
+    code bytes b, ``second`` pointing at a zero pad byte for 8-bit codes (``pad``: its index)."""
+
+    def __init__(self, ranges: Ranges, pad: int) -> None:
+        first, second, lo, levels, span = [], [], [], [], []
+        offset = 0
+        for q in (ranges.pose, ranges.appearance):
+            wide = q.bits == 16
+            n_wide = int(np.count_nonzero(wide))
+            rank = np.cumsum(wide) - 1
+            narrow_rank = np.cumsum(~wide) - 1
+            f = np.where(wide, offset + 2 * rank, offset + 2 * n_wide + narrow_rank)
+            first.append(f)
+            second.append(np.where(wide, f + 1, pad))
+            lo.append(q.lo)
+            levels.append((np.left_shift(1, q.bits) - 1).astype(np.float64))
+            span.append(q.hi - q.lo)
+            offset += q.n_bytes
+        self.ranges = ranges
+        self.n_pose = ranges.pose.size
+        self.size = self.n_pose + ranges.appearance.size
+        # every table as long as the longest, so that a batch's tables stack without padding
+        fill = N_POSE + MAX_APPEARANCE - self.size
+        self.first = np.concatenate([*first, np.full(fill, pad)])
+        self.second = np.concatenate([*second, np.full(fill, pad)])
+        self.lo = np.concatenate([*lo, np.zeros(fill)])
+        self.levels = np.concatenate([*levels, np.ones(fill)])
+        self.span = np.concatenate([*span, np.zeros(fill)])
+
+
+_PAD = 2 * (N_POSE + MAX_APPEARANCE)   # the zero byte after the longest codes
+_dequants: OrderedDict[int, _Dequant] = OrderedDict()
+_dequants_lock = threading.Lock()
+
+
+def _dequant(ranges: Ranges) -> _Dequant:
+    with _dequants_lock:
+        hit = _dequants.get(id(ranges))
+        if hit is not None and hit.ranges is ranges:
+            _dequants.move_to_end(id(ranges))
+            return hit
+    made = _Dequant(ranges, _PAD)
+    with _dequants_lock:
+        _dequants[id(ranges)] = made
+        while len(_dequants) > 4096:
+            _dequants.popitem(last=False)
+    return made
+
+
+def _frame(seq: int, capture_time: float, pose: np.ndarray, appearance: np.ndarray,
+           fit_error: float, mode: str) -> Frame:
+    """A Frame from fields already checked as Frame.__post_init__ checks them (pose and C_G
+    read-only float64 rows); building it directly spares a decode the checks' copies."""
+    frame = object.__new__(Frame)
+    for name, value in (("seq", seq), ("capture_time", capture_time), ("pose", pose),
+                        ("appearance", appearance), ("fit_error", fit_error), ("mode", mode),
+                        ("version", WIRE_VERSION)):
+        object.__setattr__(frame, name, value)
+    return frame
+
+
+def decode_frames(payloads: Sequence[object], ranges: Sequence[Ranges]
+                  ) -> list[Frame | ProtocolError]:
+    """Decode many frames at once, payload i with ranges[i]: for each, the Frame that
+    ``decode_frame`` gives or the ProtocolError it raises. Frames in encode_frame's layout are
+    read with one header parse each and dequantised together in a few array operations; any other
+    payload goes through ``decode_frame``."""
+    if len(payloads) != len(ranges):
+        raise ValueError("decode_frames needs one Ranges per payload")
+    out: list[Frame | ProtocolError | None] = [None] * len(payloads)
+    fast: list[tuple[int, tuple, _Dequant, bytes]] = []
+    for i, (payload, r) in enumerate(zip(payloads, ranges, strict=True)):
+        data = bytes(payload) if isinstance(payload, memoryview | bytearray) else payload
+        head = (_canonical(data, r) if isinstance(data, bytes) and len(data) <= FRAME_MAX_BYTES
+                else None)
+        if head is None:
+            try:
+                out[i] = decode_frame(payload, r)
+            except ProtocolError as exc:
+                out[i] = exc
+            continue
+        fast.append((i, head, _dequant(r), data[len(data) - r.n_bytes:]))
+    if fast:
+        width = _PAD + 1
+        b = np.frombuffer(b"".join(codes.ljust(width, b"\0") for *_, codes in fast),
+                          np.uint8).reshape(len(fast), width)
+        k = max(d.size for _, _, d, _ in fast)
+
+        def table(name: str) -> np.ndarray:
+            return np.stack([getattr(d, name) for _, _, d, _ in fast])[:, :k]
+
+        rows = np.arange(len(fast))[:, None]
+        codes = b[rows, table("first")] + 256.0 * b[rows, table("second")]
+        values = table("lo") + codes / table("levels") * table("span")
+        values.setflags(write=False)
+        for row, (i, (seq, capture_time, mode, fit_error), d, _) in enumerate(fast):
+            out[i] = _frame(seq, capture_time, values[row, :d.n_pose], values[row, d.n_pose:d.size],
+                            fit_error, WIRE_MODES[mode])
+    return out  # type: ignore[return-value]
 
 
 # --- Profile -----------------------------------------------------------------------------------

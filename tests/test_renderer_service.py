@@ -116,3 +116,17 @@ def test_profiles_are_fetched_off_the_render_thread():
         assert [d.player for d in service.step()] == ["alice"]
     finally:
         service.close()
+
+
+def test_a_bad_frame_in_a_step_is_counted_and_the_others_are_drawn():
+    config = RendererConfig(session="s", playout=PlayoutConfig(delay=0.0), fetchers=0)
+    service, senders, drawer = world(["alice", "bob", "carol"], config)
+    service.step()
+    send(senders, "alice", 0)
+    senders["bob"][0].put(frame_key("s", "bob"), b"\x97\x01not a frame")
+    send(senders, "carol", 0)
+    drawn = service.step()
+    assert sorted(d.player for d in drawn) == ["alice", "carol"]
+    assert service.rejects.total == 1 and drawer.passes == [["alice", "carol"]]
+    # what was decoded together is what each player sent
+    assert all(np.allclose(d.appearance, 0.0, atol=0.02) for d in drawn)

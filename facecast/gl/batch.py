@@ -61,6 +61,73 @@ def batch_normals(vertices: np.ndarray, faces: np.ndarray, corners=None) -> np.n
     return (normals / norm).astype(np.float32)
 
 
+@dataclass(frozen=True, eq=False)
+class NormalMap:
+    """The smooth normals of a linear mesh ``V(C) = mean + (C @ D).reshape(k, 3)`` as the exact
+    polynomial they are: a face's (area-weighted) normal is the cross product of two edges, each
+    linear in C, so a vertex's unnormalised normal is ``b0 + C @ b1 + Q(C) @ b2`` with Q the
+    products c_i c_j of the parameter pairs (i <= j) that move some face together (pairs that
+    never share a face add nothing, and are left out). Normalised, it equals ``batch_normals`` of
+    V(C) up to float32 rounding, for a few matrix products instead of gathering every face.
+
+    pairs: (p, 2) int64; b0: (3k,) float32; b1: (n, 3k) float32; b2: (p, 3k) float32."""
+
+    pairs: np.ndarray
+    b0: np.ndarray
+    b1: np.ndarray
+    b2: np.ndarray
+
+    @classmethod
+    def build(cls, mean: np.ndarray, D: np.ndarray, faces: np.ndarray, max_terms: int | None = None
+              ) -> NormalMap | None:
+        """mean: (k, 3); D: (n, 3k); faces: (f, 3). None when it would take more than
+        ``max_terms`` products per normal (linear and pair terms; default: where gathering the
+        faces, ``batch_normals``, is about as fast)."""
+        mean = np.asarray(mean, dtype=np.float64)
+        k = len(mean)
+        n = D.shape[0]
+        f = np.asarray(faces, dtype=np.int64)
+        d = np.asarray(D, dtype=np.float64).reshape(n, k, 3)
+        moves = np.abs(d).max(axis=2) > 0                                            # (n, k)
+        touched = moves[:, f].any(axis=2)                                            # (n, faces)
+        together = (touched.astype(np.int64) @ touched.T.astype(np.int64)) > 0
+        pairs = np.argwhere(np.triu(together))
+        # measured: 209 terms on 816 vertices and 1477 faces took a third of batch_normals' time
+        limit = max_terms if max_terms is not None else 200 * len(f) // max(k, 1)
+        if n + len(pairs) > limit:
+            return None
+        A = incidence(f, k, np.float64)
+        e1_0 = mean[f[:, 1]] - mean[f[:, 0]]
+        e2_0 = mean[f[:, 2]] - mean[f[:, 0]]
+        e1 = d[:, f[:, 1]] - d[:, f[:, 0]]                                           # (n, faces, 3)
+        e2 = d[:, f[:, 2]] - d[:, f[:, 0]]
+
+        def spread(face_normals: np.ndarray) -> np.ndarray:  # (m, faces, 3) -> (m, 3k)
+            m = len(face_normals)
+            summed = A @ face_normals.transpose(1, 0, 2).reshape(len(f), 3 * m)
+            return summed.reshape(k, m, 3).transpose(1, 0, 2).reshape(m, 3 * k)
+
+        b0 = spread(np.cross(e1_0, e2_0)[None])[0]
+        b1 = spread(np.cross(e1, e2_0[None]) + np.cross(e1_0[None], e2))
+        i, j = pairs[:, 0], pairs[:, 1]
+        quad = np.cross(e1[i], e2[j])
+        off = i != j
+        quad[off] += np.cross(e1[j[off]], e2[i[off]])
+        b2 = spread(quad) if len(pairs) else np.zeros((0, 3 * k))
+        return cls(pairs, b0.astype(np.float32), b1.astype(np.float32), b2.astype(np.float32))
+
+    def normals(self, C: np.ndarray) -> np.ndarray:
+        """C: (b, n) -> unit normals (b, k, 3) float32 (a vertex on no face gets (0, 0, 0))."""
+        C = np.asarray(C, dtype=np.float32)
+        N = self.b0 + C @ self.b1
+        if len(self.pairs):
+            N += (C[:, self.pairs[:, 0]] * C[:, self.pairs[:, 1]]) @ self.b2
+        N = N.reshape(len(C), -1, 3)
+        norm = np.sqrt(np.einsum("bkd,bkd->bk", N, N))[..., None]
+        norm[norm == 0] = 1.0
+        return N / norm
+
+
 # The Blinn-Phong terms of facecast.gl.render's fragment shader, (diffuse, specular) at a world point
 # whose unit normal n faces the eye's side; evaluated per pixel, or per vertex for small tiles.
 _LIGHT_TERMS = """
@@ -501,20 +568,26 @@ class TileRenderer:
 
 
 def cluster_lod(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, cell: float,
-                uv_cell: float = 1.0 / 64) -> tuple[np.ndarray, np.ndarray]:
+                uv_cell: float = 1.0 / 64, shapes: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
     """A coarser level of detail by vertex clustering: vertices sharing a ``cell``-sized (m) cube
     and a ``uv_cell``-sized texture square (so texture seams stay apart) merge into the one
-    nearest their mean; faces that collapse go.
+    nearest their mean; faces that collapse go. With ``shapes``, the same vertices in other
+    expressions, vertices merge only where they also move alike in every shape (their moves,
+    rounded to cells, are equal): lips that touch at rest but part when the mouth opens stay
+    apart, while what an expression moves as one (or leaves still) is clustered as at rest.
 
-    vertices: (n, 3); faces: (f, 3); uv: (n, 2). Returns (keep (k,) int64 indices of the kept
-    vertices, lod_faces (g, 3) int32 indices into ``keep``). Every kept vertex is an original
-    one, so anything linear in the vertices (a vertex map) stays linear."""
+    vertices: (n, 3); faces: (f, 3); uv: (n, 2); shapes: (s, n, 3) or None. Returns (keep (k,)
+    int64 indices of the kept vertices, lod_faces (g, 3) int32 indices into ``keep``). Every kept
+    vertex is an original one, so anything linear in the vertices (a vertex map) stays linear."""
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     if cell <= 0:
         return np.arange(len(v)), f.astype(np.int32)
-    key = np.concatenate([np.floor(v / cell), np.floor(np.asarray(uv, dtype=np.float64) / uv_cell)],
-                         axis=1).astype(np.int64)
+    others = [] if shapes is None else [np.round((np.asarray(x, dtype=np.float64) - v) / cell)
+                                         for x in shapes]
+    key = np.concatenate([np.floor(v / cell), *others,
+                          np.floor(np.asarray(uv, dtype=np.float64) / uv_cell)], axis=1).astype(np.int64)
     _, cluster = np.unique(key, axis=0, return_inverse=True)
     cluster = cluster.reshape(-1)
     n_clusters = int(cluster.max()) + 1

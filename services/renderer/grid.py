@@ -3,10 +3,12 @@ grid of equal tiles), and the players of a pass are drawn together (facecast.gl.
 one draw call per avatar, one read-back of just the tiles drawn).
 
 An avatar whose ``mesh(C_A)`` is its vertex map's vertices on a fixed triangulation, uv and
-texture (checked once per avatar) has the vertices and normals of all its players of a pass
-computed in one batch (float32), on a coarser level of detail (vertex clustering at about ``lod_pixels``
-pixels of the tile: small tiles do not need every triangle, and the software rasteriser's time
-goes with the triangle count); any other avatar is drawn from ``mesh(C_A)`` as it is. An avatar
+texture (checked once per avatar) has the vertices of all its players of a pass computed in one
+batch (float32) and their normals from the polynomial they are in C_A (facecast.gl.batch.NormalMap),
+on a coarser level of detail for small tiles (vertex clustering at about ``lod_pixels`` pixels of
+the tile, at rest and in every expression, so that an open mouth stays open: small tiles do not
+need every triangle, and the software rasteriser's time goes with the triangle count); any other
+avatar is drawn from ``mesh(C_A)`` as it is. An avatar
 whose back faces change no pixel of a few turned poses (a closed head) is drawn with them culled:
 the rasteriser's time for 64 studio heads fell by about 40 %.
 """
@@ -18,8 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from facecast.geometry import euler_to_matrix
-from facecast.gl.batch import Tile, TileRenderer, batch_normals, cluster_lod, incidence
+from facecast.geometry import euler_to_matrix, euler_to_matrix_batch
+from facecast.gl.batch import NormalMap, Tile, TileRenderer, batch_normals, cluster_lod, incidence
 from facecast.mesh import Mesh
 
 from .draw import NEUTRAL_POSE, AvatarDrawer
@@ -28,14 +30,16 @@ from .draw import NEUTRAL_POSE, AvatarDrawer
 @dataclass(frozen=True, eq=False)
 class _Linear:
     """What an avatar's mesh is made of when it is linear in C_A: the kept vertices (k,) of the
-    level of detail, its template mesh (faces, uv, texture), face incidence for the normals, and
-    the vertex map restricted to the kept vertices in float32: mean (k, 3) and D (n, 3k)."""
+    level of detail, its template mesh (faces, uv, texture), face incidence for the normals, the
+    vertex map restricted to the kept vertices in float32: mean (k, 3) and D (n, 3k), and its
+    normals as a polynomial in C_A (None where gathering the faces is faster)."""
 
     keep: np.ndarray
     template: Mesh
     corners: object
     mean: np.ndarray
     D: np.ndarray
+    normal_map: NormalMap | None = None
 
 
 def pose_motion(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -44,6 +48,15 @@ def pose_motion(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     R = euler_to_matrix(pose[0], pose[1], pose[2])
     scale = float(np.clip(pose[5], 0.5, 2.0)) if pose[5] > 0 else 1.0
     return R, np.array([pose[3], pose[4], 0.0]), scale
+
+
+def pose_motions(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``pose_motion`` of each pose at once: poses (b, 6) -> (R (b, 3, 3), t (b, 3), scale (b,))."""
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 6)
+    t = np.zeros((len(poses), 3))
+    t[:, :2] = poses[:, 3:5]
+    scale = np.where(poses[:, 5] > 0, np.clip(poses[:, 5], 0.5, 2.0), 1.0)
+    return euler_to_matrix_batch(poses[:, :3]), t, scale
 
 
 def grid_shape(n: int) -> tuple[int, int]:
@@ -56,17 +69,22 @@ class GridDrawer(AvatarDrawer):
     """An AvatarDrawer whose ``width`` x ``height`` is each player's tile, drawing many players
     per pass with ``draw_players``. Players keep their tile while they stay; the page grows (and
     is drawn again whole) when more players come than it holds. lod_pixels: the clustering cell
-    in pixels of the tile (0: every triangle); trilinear: texture sampling as AvatarDrawer's
+    in pixels of the tile (0: every triangle; None: 5 for tiles up to 240 pixels high, every
+    triangle for larger ones, where 5 pixels still dropped a tenth of them); lod_expressions:
+    cluster in every expression (each parameter at one) as well as at rest, so that what an
+    expression moves apart keeps its detail (at rest alone, 160x120 tiles lost open mouths and
+    eye shapes); trilinear: texture sampling as AvatarDrawer's
     (else bilinear from the nearest mip level, see TileRenderer); vertex_lighting: light per
     vertex (see TileRenderer; None: for tiles up to 240 pixels high, where it differed from
     per-pixel lighting by about one level of 255 on average, a few highlight pixels by more;
     not for larger ones)."""
 
     def __init__(self, width: int = 160, height: int = 120, distance: float = 0.8, light=None,
-                 background=(38, 42, 52), lod_pixels: float = 5.0, trilinear: bool = False,
-                 vertex_lighting: bool | None = None):
+                 background=(38, 42, 52), lod_pixels: float | None = None, trilinear: bool = False,
+                 vertex_lighting: bool | None = None, lod_expressions: bool = True):
         super().__init__(width, height, distance, light, background)
-        self.lod_pixels = lod_pixels
+        self.lod_pixels = (5.0 if height <= 240 else 0.0) if lod_pixels is None else lod_pixels
+        self.lod_expressions = lod_expressions
         self.trilinear = trilinear
         self.vertex_lighting = height <= 240 if vertex_lighting is None else vertex_lighting
         self._tiles: TileRenderer | None = None
@@ -139,12 +157,17 @@ class GridDrawer(AvatarDrawer):
                 normals = batch_normals(b.vertices[None], a.faces)[0]
                 if np.allclose(normals, b.normals, atol=1e-4):
                     cell = self.lod_pixels * self.distance / float(self.camera_for(avatar).K[0, 0])
-                    keep, faces = cluster_lod(a.vertices, a.faces, a.uv, cell, uv_cell=0.1)
+                    # each parameter at one (a blendshape fully on): what moves keeps its detail
+                    shapes = (np.stack([vm.vertices(e) for e in np.eye(n)])
+                              if self.lod_expressions else None)
+                    keep, faces = cluster_lod(a.vertices, a.faces, a.uv, cell, uv_cell=0.1,
+                                              shapes=shapes)
                     lod = Mesh(vertices=a.vertices[keep], faces=faces, uv=a.uv[keep], texture=a.texture)
                     D = vm.D.reshape(-1, 3, n)[keep].reshape(-1, n).T
                     found = _Linear(keep, lod, incidence(faces, len(keep), np.float32),
                                     np.ascontiguousarray(vm.mean[keep], dtype=np.float32),
-                                    np.ascontiguousarray(D, dtype=np.float32))
+                                    np.ascontiguousarray(D, dtype=np.float32),
+                                    NormalMap.build(vm.mean[keep], D, faces))
         self._linear[avatar.name] = found
         return found
 
@@ -157,7 +180,10 @@ class GridDrawer(AvatarDrawer):
         t = linear.template
         C = np.stack(c_avatars).astype(np.float32)
         V = linear.mean + (C @ linear.D).reshape(len(C), *linear.mean.shape)
-        N = batch_normals(V, t.faces, linear.corners)
+        if linear.normal_map is not None:
+            N = linear.normal_map.normals(C)
+        else:
+            N = batch_normals(V, t.faces, linear.corners)
         return [(t, v, nrm) for v, nrm in zip(V, N, strict=True)]
 
     def culls(self, avatar) -> bool:
@@ -217,10 +243,10 @@ class GridDrawer(AvatarDrawer):
             avatar = group[0][1]
             cam = self.camera_for(avatar)
             cull = self.culls(avatar)
-            for (player, _, _, pose), (mesh, v, n) in zip(group, self._meshes(avatar, [g[2] for g in group]),
-                                                          strict=True):
-                R, t, s = pose_motion(pose if pose is not None else NEUTRAL_POSE)
-                tiles.append(Tile(mesh, cam, self.origin(player), R, t, s, v, n, cull))
+            Rs, ts, ss = pose_motions([g[3] if g[3] is not None else NEUTRAL_POSE for g in group])
+            for (player, *_), (mesh, v, n), R, t, s in zip(group, self._meshes(avatar, [g[2] for g in group]),
+                                                           Rs, ts, ss, strict=True):
+                tiles.append(Tile(mesh, cam, self.origin(player), R, t, float(s), v, n, cull))
                 players.append(player)
         pictures = self._tiles.draw(tiles, self.light, self.background)
         return dict(zip(players, pictures, strict=True))

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from facecast.memory import MemoryReleaser
-from protocol.codec import RejectCounter, decode_frame, decode_profile
+from protocol.codec import RejectCounter, decode_frames, decode_profile
 from protocol.keys import parse_key, pattern, profile_key
 from protocol.limits import FRAME_MAX_BYTES, ProtocolError
 from protocol.messages import Profile
@@ -109,6 +109,7 @@ class RendererService:
         self.releaser = MemoryReleaser()  # a renderer runs for days: freed memory goes back once a minute
         self.rejects = RejectCounter(log, "message")
         self.players: dict[str, _Player] = {}
+        self._names: dict[str, str] = {}   # frame key -> player, parsed once per key
         self.counts: dict[str, int] = {"frames": 0, "no_profile": 0, "no_avatar": 0,
                                        "joined": 0, "left": 0, "drawn": 0, "superseded": 0}
         self._frames = bus.subscribe(pattern(config.session, "frame", config.player), capacity=4096,
@@ -231,24 +232,36 @@ class RendererService:
         keep = self.config.keep_newest
         if keep is not None:
             msgs = self._newest(msgs, keep)
+        todo = []
         for msg in msgs:
             self.counts["frames"] += 1
-            try:
-                name = parse_key(msg.key).player
-            except ProtocolError as exc:
-                self.rejects.reject(exc, msg.key)
-                continue
+            name = self._names.get(msg.key)
+            if name is None:
+                try:
+                    name = parse_key(msg.key).player
+                except ProtocolError as exc:
+                    self.rejects.reject(exc, msg.key)
+                    continue
+                if len(self._names) >= 4096:
+                    self._names.clear()
+                self._names[msg.key] = name
             p = self._player(name)
             self._fetch_profile(name, p, now)
             if p.profile is None:
                 self.counts["no_profile"] += 1
                 continue
-            frame = self.rejects.guard(decode_frame, msg.payload, p.profile.ranges, key=msg.key)
-            if frame is not None:
-                self.playout.push(name, frame, msg.received)
-                p.arrivals[frame.seq] = msg.received
-                if len(p.arrivals) > 128:
-                    del p.arrivals[next(iter(p.arrivals))]
+            todo.append((msg, name, p))
+        # the step's frames are decoded together (a header parse each, one dequantisation)
+        frames = decode_frames([msg.payload for msg, _, _ in todo],
+                               [p.profile.ranges for _, _, p in todo])
+        for (msg, name, p), frame in zip(todo, frames, strict=True):
+            if isinstance(frame, ProtocolError):
+                self.rejects.reject(frame, msg.key)
+                continue
+            self.playout.push(name, frame, msg.received)
+            p.arrivals[frame.seq] = msg.received
+            if len(p.arrivals) > 128:
+                del p.arrivals[next(iter(p.arrivals))]
 
     def _newest(self, msgs: list, keep: int) -> list:
         """The last ``keep`` messages of each key, in arrival order; the older ones of a step
