@@ -13,7 +13,10 @@ figures under the single-cell keys (``moaam``, ``soaam``, ``kernel``, ``moaam_tr
 speeds ``kernel_us_per_warp``, ``tracking_ms_median`` and ``generic_ms_median``), ``matrix`` (per cell:
 settings, moaam, soaam, failures, goals) and ``worst`` (the cell with the lowest MOAAM
 ``gte_mean_le_0.1``). ``failures`` logs every frame MOAAM got wrong (GTE_mean > 0.1): its true and fitted
-pose, region, the likely cause and the stage it came from. With ``--init landmarks`` (the default) both
+pose, the angle between the two rotations, region, the start's own GTE_mean in the centre camera
+(``gte_start``), the likely cause and the stage it came from ("start" when the start was already off).
+Each frame's image noise and fits draw from generators spawned for that frame from the cell's, so a
+change to the fit does not change the images of later frames. With ``--init landmarks`` (the default) both
 methods start from a real-face localiser's landmarks (``--localiser``, MediaPipe by default) found on
 the same noisy images they fit (``--landmark-weight`` keeps them as a soft term in the search, the
 fitter's landmark anchor; ``--init coarse`` is the fitter's own template start). Writes a CED plot, a
@@ -54,8 +57,9 @@ class FitBenchOptions:
     simulated binary crossover and polynomial mutation); check: the fit rejects mirror-flipped and
     over-turned solutions (FitSettings.reject_flips); init: the generic start of both methods ("coarse",
     "box", or "landmarks": ``localiser``'s points in each camera the method fits, found on the same noisy
-    images); landmark_weight: FitSettings.landmark_weight (None: its default); tracking: also run the
-    tracking and kernel timings; fresh: refit cached cells."""
+    images); landmark_weight: FitSettings.landmark_weight (None: its default); race: FitSettings.race_deg,
+    the yaw offsets of the generic fit's race (None: its default; () or (0,): no race); tracking: also
+    run the tracking and kernel timings; fresh: refit cached cells."""
 
     json_path: str | None = None
     seed: int = 0
@@ -81,6 +85,7 @@ class FitBenchOptions:
     check: bool = False
     localiser: str = "mediapipe"
     landmark_weight: float | None = None
+    race: tuple[float, ...] | None = None
     tracking: bool = True
     fresh: bool = False
 
@@ -198,6 +203,8 @@ def fit_settings(o: FitBenchOptions):
     over["reject_flips"] = o.check
     if o.landmark_weight is not None:
         over["landmark_weight"] = float(o.landmark_weight)
+    if o.race is not None:
+        over["race_deg"] = tuple(float(d) for d in o.race)
     moaam = FitSettings(mode="moaam", budget_warps=o.budget, depth=o.depth, init=o.init, detrend=o.detrend,
                         **over)
     soaam = FitSettings(mode="soaam", budget_warps=o.soaam_budget or o.budget // 2, init=o.init,
@@ -209,7 +216,7 @@ def cell_settings(o: FitBenchOptions) -> dict:
     """What identifies a cell's figures (and its cache entry)."""
     keys = ("seed", "rig_angle", "noise", "background", "identities", "frames", "learning_identities",
             "expressions", "budget", "soaam_budget", "depth", "init", "detrend", "operators", "check",
-            "localiser", "landmark_weight")
+            "localiser", "landmark_weight", "race")
     return {k: getattr(o, k) for k in keys}
 
 
@@ -241,37 +248,68 @@ def _pose_error(res_p: np.ndarray, sample) -> dict:
             "pitch_fit": float(fit[0]), "yaw_fit": float(fit[1]), "roll_fit": float(fit[2])}
 
 
-def failure_cause(yaw_true: float, yaw_fit: float, pitch_err: float, roll_err: float) -> str:
+def failure_cause(yaw_true: float, yaw_fit: float, pitch_err: float, roll_err: float,
+                  rotation_err: float | None = None) -> str:
     """Why a frame failed, from its pose (degrees): "mirror" (turned to the other side), "over-turned",
-    "under-turned", "pitch-roll", else "position-scale" (the angles are right, the face is misplaced)."""
+    "under-turned", "pitch-roll", else "position-scale" (the angles are right, the face is misplaced).
+
+    rotation_err: the angle between the fitted and the true head rotation; where given it decides
+    "pitch-roll" instead of the Euler angles' differences, which near a profile (yaw ±90°, where pitch
+    and roll turn about the same axis) can be large for the same rotation."""
     if abs(yaw_true) >= 15.0 and abs(yaw_fit) >= 10.0 and np.sign(yaw_fit) != np.sign(yaw_true):
         return "mirror"
     if abs(yaw_fit) > abs(yaw_true) + 15.0:
         return "over-turned"
     if abs(yaw_fit) < abs(yaw_true) - 15.0:
         return "under-turned"
-    if max(abs(pitch_err), abs(roll_err)) > 12.0:
+    tilt = max(abs(pitch_err), abs(roll_err)) if rotation_err is None else rotation_err
+    if tilt > 12.0:
         return "pitch-roll"
     return "position-scale"
 
 
-def _failure(i: int, o: FitBenchOptions, sample, res, gm: float, gx: float, theta_th_deg: float) -> dict:
-    """One failed MOAAM frame: pose, region, cause and stage ("start": the start's yaw was already more
-    than 15 degrees off; "switch": the switch went single-objective on the camera the face turns away from;
-    else "search")."""
+def rotation_error(angles_a, angles_b) -> float:
+    """The angle (degrees) between two head rotations given as [pitch, yaw, roll] in degrees."""
+    from facecast.geometry import euler_to_matrix
+
+    ra = euler_to_matrix(*np.radians(np.asarray(angles_a, dtype=np.float64)))
+    rb = euler_to_matrix(*np.radians(np.asarray(angles_b, dtype=np.float64)))
+    c = (float(np.trace(ra.T @ rb)) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def _failure(i: int, o: FitBenchOptions, sample, res, gm: float, gx: float, theta_th_deg: float,
+             tables=None) -> dict:
+    """One failed MOAAM frame: pose, region, cause and stage ("start": the start itself was off, its
+    GTE_mean in the centre camera above FAIL_GTE (``gte_start``, with ``tables`` and the start's
+    chromosome), else its yaw more than 15 degrees off; "switch": the switch went single-objective on the
+    camera the face turns away from; else "search": the start was right and the search lost it)."""
     pose = _pose_error(res.P, sample)
+    true_angles = [pose["pitch_true"], pose["yaw_true"], pose["roll_true"]]
+    rot = rotation_error([pose["pitch_fit"], pose["yaw_fit"], pose["roll_fit"]], true_angles)
     cause = failure_cause(pose["yaw_true"], pose["yaw_fit"], pose["pitch_fit"] - pose["pitch_true"],
-                          pose["roll_fit"] - pose["roll_true"])
+                          pose["roll_fit"] - pose["roll_true"], rot)
     start_yaw = float(np.degrees(res.start_pose[1])) if res.start_pose is not None else float("nan")
+    gte_start = float("nan")
+    if tables is not None and getattr(res, "start_x", None) is not None:
+        from facecast.fit.objective import geometry
+
+        lm, _ = geometry(tables, np.asarray(res.start_x)[None], sample.camera)
+        gte_start = float(metrics.gte(lm[0], sample.landmarks2d, frontal_d_eye(sample))[0])
     yt = pose["yaw_true"]
-    if np.isfinite(start_yaw) and abs(start_yaw - yt) > 15.0:
+    if np.isfinite(gte_start):
+        start_off = gte_start > FAIL_GTE
+    else:
+        start_off = np.isfinite(start_yaw) and abs(start_yaw - yt) > 15.0
+    if start_off:
         stage = "start"
     elif (res.region == "R2" and yt > theta_th_deg) or (res.region == "R3" and yt < -theta_th_deg):
         stage = "switch"
     else:
         stage = "search"
     return {"frame": i, "identity": i // max(o.frames, 1), "gte_mean": gm, "gte_max": gx, **pose,
-            "yaw_start": start_yaw, "region": res.region, "rejected": int(res.rejected), "cause": cause,
+            "rotation_err": rot, "yaw_start": start_yaw, "gte_start": gte_start, "region": res.region,
+            "rejected": int(res.rejected), "cause": cause,
             "stage": stage}
 
 
@@ -336,7 +374,10 @@ def fit_cell(o: FitBenchOptions, model, tables, work: Path, out: Path, rng: np.r
     label = f"cell s{o.seed} a{o.rig_angle:g} n{o.noise:g} {o.background}"
     for i, views in enumerate(tqdm(frames, desc=label, leave=False, disable=None)):
         left, centre, right = views["left"], views["centre"], views["right"]
-        imgs = [gray_image(v.image, o.noise, rng) for v in (left, centre, right)]
+        # each frame's own generators (spawned, not drawn): its noise and its fits do not depend on how
+        # many random numbers the fits of the frames before it took
+        noise_rng, fit_rng = rng.spawn(2)
+        imgs = [gray_image(v.image, o.noise, noise_rng) for v in (left, centre, right)]
         if theta is None:
             theta = float(np.degrees(threshold_angle([left.camera, right.camera])))
         truth = centre.landmarks2d
@@ -347,10 +388,11 @@ def fit_cell(o: FitBenchOptions, model, tables, work: Path, out: Path, rng: np.r
             from facecast.locate.multiview import landmarks_per_camera
 
             found = landmarks_per_camera(imgs, localiser)
-        res_m = fit_frame(model, [imgs[0], imgs[2]], [left.camera, right.camera], rng=rng, settings=moaam_fit,
-                          tables=tables, landmarks=None if found is None else [found[0], found[2]])
+        res_m = fit_frame(model, [imgs[0], imgs[2]], [left.camera, right.camera], rng=fit_rng,
+                          settings=moaam_fit, tables=tables,
+                          landmarks=None if found is None else [found[0], found[2]])
         pred_m = project_result(tables, res_m, centre.camera)
-        res_s = fit_frame(model, [imgs[1]], [centre.camera], rng=rng, settings=soaam_fit, tables=tables,
+        res_s = fit_frame(model, [imgs[1]], [centre.camera], rng=fit_rng, settings=soaam_fit, tables=tables,
                           landmarks=None if found is None else [found[1]])
         pred_s = res_s.landmarks[0]
         for key, res, pred in (("moaam", res_m, pred_m), ("soaam", res_s, pred_s)):
@@ -359,7 +401,7 @@ def fit_cell(o: FitBenchOptions, model, tables, work: Path, out: Path, rng: np.r
                               int(res.warps), yaw, res.region))
         gm_m, gx_m = rows["moaam"][-1][:2]
         if gm_m > FAIL_GTE:
-            failures.append(_failure(i, o, centre, res_m, gm_m, gx_m, theta))
+            failures.append(_failure(i, o, centre, res_m, gm_m, gx_m, theta, tables))
         marks = [(truth, (0, 0, 255)), (pred_s, (255, 128, 0)), (pred_m, (0, 255, 0))]
         tiles.append((gm_m, i, _draw(imgs[1], marks, f"yaw {yaw:+.0f} {res_m.region} {gm_m:.2f}")))
     cell: dict = {"settings": cell_settings(o)}
@@ -484,35 +526,46 @@ def run_fit(o: FitBenchOptions) -> dict:
     return run_matrix(o, FitMatrix.single(o))
 
 
+def _cpu_us_per_warp(call, n_warps: int, repeats: int) -> tuple[float, float]:
+    """(best, median) CPU microseconds per warp of ``call()`` over ``repeats`` runs after a warm-up. CPU
+    time (time.process_time), not wall time: on a shared machine the wall clock counts the other
+    processes' turns too."""
+    call()  # compile / warm up
+    times = []
+    for _ in range(repeats):
+        t = time.process_time()
+        call()
+        times.append(time.process_time() - t)
+    return min(times) / n_warps * 1e6, float(np.median(times)) / n_warps * 1e6
+
+
 def kernel_timing(model, tables, image: np.ndarray, camera, rng: np.random.Generator,
-                  repeats: int = 7) -> dict:
-    """Microseconds per warp (best of ``repeats``, population 100, one camera) for each kernel."""
-    from facecast.fit.objective import KERNELS, camera_errors
+                  repeats: int = 9) -> dict:
+    """CPU microseconds per warp (median of ``repeats``, population 100, one camera) for each kernel, and
+    for the default kernel also the best run, two cameras sharing the model texture, and two cameras on
+    the half-pixel (checkerboard) tables. Single-threaded when run as the Makefile runs it
+    (OPENBLAS_NUM_THREADS=1; the numba kernels are serial)."""
+    from facecast.fit.objective import KERNELS, camera_errors, evaluate, stack_images, subsample_tables
     from facecast.fit.start import search_box
 
     box = search_box(model, [camera], [image])
     X = box.low + rng.random((100, box.low.size)) * (box.high - box.low)
     timing = {}
     for kernel in KERNELS:
-        camera_errors(tables, image, camera, X, kernel=kernel)  # compile / warm up
-        best = np.inf
-        for _ in range(repeats):
-            t = time.perf_counter()
-            camera_errors(tables, image, camera, X, kernel=kernel)
-            best = min(best, time.perf_counter() - t)
-        timing[f"{kernel}_us_per_warp"] = best / len(X) * 1e6
+        best, median = _cpu_us_per_warp(lambda k=kernel: camera_errors(tables, image, camera, X, kernel=k),
+                                        len(X), repeats)
+        timing[f"{kernel}_us_per_warp"] = median
+        if kernel == "numba":
+            timing["numba_us_per_warp_best"] = best
     timing["speedup_numba_vs_numpy"] = timing["numpy_us_per_warp"] / timing["numba_us_per_warp"]
-    from facecast.fit.objective import evaluate, stack_images
-
     stack = stack_images([image, image[:, ::-1]])  # two cameras' images: the texture is shared
-    evaluate(tables, X, stack, [camera, camera])
-    best = np.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        evaluate(tables, X, stack, [camera, camera])
-        best = min(best, time.perf_counter() - t)
-    timing["numba_two_cameras_us_per_warp"] = best / (2 * len(X)) * 1e6
+    half = subsample_tables(tables, 2)
+    timing["numba_two_cameras_us_per_warp"] = _cpu_us_per_warp(
+        lambda: evaluate(tables, X, stack, [camera, camera]), 2 * len(X), repeats)[1]
+    timing["numba_two_cameras_half_pixels_us_per_warp"] = _cpu_us_per_warp(
+        lambda: evaluate(half, X, stack, [camera, camera]), 2 * len(X), repeats)[1]
     timing["reference_frame_pixels"] = int(model.ref.n_pixels)
+    timing["clock"] = "cpu"
     return timing
 
 
@@ -615,6 +668,10 @@ def fit(parser: argparse.ArgumentParser):
     parser.add_argument("--landmark-weight", type=float, default=None,
                         help="weight of the localiser's landmarks in the search objective with --init "
                              "landmarks (0: the photometric objective alone; default: the fitter's)")
+    parser.add_argument("--race", type=comma_list(float), default=None,
+                        help="yaw offsets (degrees; negative: back towards frontal) of the generic fit's "
+                             "race: searches from the start and from it re-posed by each, the best by the "
+                             "objective (0: no race; default: the fitter's)")
     parser.add_argument("--no-detrend", dest="detrend", action="store_false",
                         help="z-scored textures in the objective instead of removing a shading plane")
     parser.add_argument("--operators", default="default", choices=OPERATORS,

@@ -73,6 +73,7 @@ def test_matrix_has_a_cell_per_combination_resumes_and_repeats(work, tmp_path):
         assert sum(c["failure_summary"]["by_cause"].values()) == len(c["failures"])
         for f in c["failures"]:
             assert f["gte_mean"] > 0.1 and f["cause"] and f["stage"] in ("start", "switch", "search")
+            assert f["rotation_err"] >= 0.0 and "gte_start" in f  # the start's own error in the centre camera
         assert (tmp_path / "a" / c["files"]["worst_strip"].split("/")[-1]).is_file()
     # today's single-cell keys are the first cell's
     assert first["moaam"] == cells[0]["moaam"] and first["soaam"] == cells[0]["soaam"]
@@ -116,3 +117,26 @@ def test_worst_cell_and_failure_causes():
     assert failure_cause(70.0, 40.0, 0.0, 0.0) == "under-turned"
     assert failure_cause(30.0, 32.0, 20.0, 0.0) == "pitch-roll"
     assert failure_cause(30.0, 32.0, 2.0, 1.0) == "position-scale"
+
+
+def test_near_a_profile_the_cause_reads_the_rotation_not_the_euler_angles():
+    from bench.fit import rotation_error
+
+    # at yaw +90 degrees pitch and roll turn about the same axis: (20, 90, 20) is the rotation (0, 90, 0)
+    assert rotation_error([20.0, 90.0, 20.0], [0.0, 90.0, 0.0]) == pytest.approx(0.0, abs=1e-6)
+    assert rotation_error([0.0, 30.0, 0.0], [0.0, 0.0, 0.0]) == pytest.approx(30.0)
+    assert failure_cause(90.0, 90.0, 20.0, 20.0) == "pitch-roll"  # the Euler angles alone
+    same = rotation_error([20.0, 90.0, 20.0], [0.0, 90.0, 0.0])
+    assert failure_cause(90.0, 90.0, 20.0, 20.0, same) == "position-scale"
+    tilted = rotation_error([20.0, 90.0, -20.0], [0.0, 90.0, 0.0])
+    assert tilted == pytest.approx(40.0) and failure_cause(90.0, 90.0, 20.0, -20.0, tilted) == "pitch-roll"
+
+
+def test_the_race_is_a_cell_setting():
+    from bench.fit import cell_settings, fit_settings
+    from facecast.fit.fitter import RACE_DEG
+
+    base, raced = FitBenchOptions(), FitBenchOptions(race=(-10.0,))
+    assert fit_settings(base)[0].race_deg == RACE_DEG  # the fitter's default
+    assert fit_settings(raced)[0].race_deg == fit_settings(raced)[1].race_deg == (-10.0,)
+    assert cell_settings(base) != cell_settings(raced)

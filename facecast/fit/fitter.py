@@ -52,6 +52,9 @@ CHECK_PROBES = 6
 # changing their fraction within 0.1, but on the noisy, cluttered bench fit matrix it cost the worst cell
 # four frames (s0, 40 degrees: 0.867 -> 0.733 within 0.1; s1, 20 degrees: 0.900 -> 0.933).
 LANDMARK_WEIGHT = 0.0
+# The race of generic fits from a coarse or landmarks start (FitSettings.race_deg): the yaw offsets,
+# degrees, of the further searches beside the one from the start itself.
+RACE_DEG: tuple[float, ...] = ()
 SBX_OPS = ga.Operators(crossover_prob=0.9, mutation_prob=0.25, crossover="sbx", mutation="polynomial")
 
 
@@ -101,6 +104,13 @@ class FitSettings:
     (:mod:`facecast.fit.anchor`) added to each camera's search objective: the localiser's points the
     start was fitted to, each camera trusted by the face's slant to it; 0 (LANDMARK_WEIGHT, the
     default): the photometric objective alone. Other starts ignore it.
+    race_deg: a generic fit from a coarse or landmarks start races one search from the start against one
+    from each re-posing of it turned by these yaw offsets (degrees; positive further in the direction the
+    face turns), each on an even share of the budget, the lowest plain objective over every camera
+    winning (:func:`_race`); () (RACE_DEG, the default): one search. Off by default: on the studio bench
+    fit's turned faces (|yaw| >= 50 degrees, seeds 0-1, 20 and 40 degree rigs, noise 4, cluttered) a race
+    against -10 degrees put 0.78/0.78 of frames within GTE 0.1 in two cells against 0.89/0.72 with one
+    search, and a race against -10 and +15 degrees 0.78/0.72.
     """
 
     mode: str = "moaam"
@@ -122,6 +132,7 @@ class FitSettings:
     refine: bool = False
     reject_flips: bool = False
     landmark_weight: float = LANDMARK_WEIGHT
+    race_deg: tuple[float, ...] = RACE_DEG
 
     def __post_init__(self) -> None:
         if self.mode not in FIT_MODES:
@@ -137,6 +148,10 @@ class FitSettings:
                              f"{self.pop_size}")
         if not (np.isfinite(self.landmark_weight) and self.landmark_weight >= 0):
             raise UsageError(f"landmark_weight must be a finite number >= 0, got {self.landmark_weight!r}")
+        object.__setattr__(self, "race_deg", tuple(float(d) for d in self.race_deg))
+        if not all(np.isfinite(d) and abs(d) < 90.0 for d in self.race_deg):
+            raise UsageError(f"race_deg must be yaw offsets in degrees between -90 and 90, got "
+                             f"{self.race_deg!r}")
         if int(self.pixel_step) < 1:
             raise UsageError(f"the pixel step must be a positive integer, got {self.pixel_step}")
         if not (self.highpass is None or self.highpass == "auto"
@@ -158,7 +173,8 @@ class FitResult:
     reinitialised: the tracker lost the face and fell back to a generic fit; start_pose: the start's
     pose genes (6,) (None for a start spread uniformly over a box); rejected: solutions the plausibility
     check (``FitSettings.reject_flips``) turned down; check: why the check last moved the fit ("mirror",
-    "over-turned", or "" when nothing was rejected).
+    "over-turned", or "" when nothing was rejected); start_x: the start's chromosome (like ``x``; None
+    for a start spread uniformly over a box), for a race the start before any re-posing.
     """
 
     C: np.ndarray
@@ -180,6 +196,7 @@ class FitResult:
     start_pose: np.ndarray | None = None
     rejected: int = 0
     check: str = ""
+    start_x: np.ndarray | None = None
 
     @property
     def x(self) -> np.ndarray:
@@ -212,8 +229,53 @@ def fit_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], *,
                          "localiser, facecast.locate), and landmarks= needs init 'landmarks'")
     problem = _set_up(model, images, cameras, settings, prior, tables)
     begin, moved = _start(problem, settings, rng, box, prior, seed_sigma, landmarks)
+    if settings.race_deg and prior is None and box is None and begin.half_width is not None:
+        return _race(problem, settings, begin, rng, t0, moved)
     run = _search(problem, settings, begin, rng)
     return _result(problem, settings, begin, run, t0, moved)
+
+
+def race_offsets(settings: FitSettings) -> tuple[float, ...]:
+    """The yaw offsets (degrees) a race starts its searches from: 0 (the start itself) first, then
+    ``settings.race_deg`` in the order given, each once."""
+    out = [0.0]
+    for d in settings.race_deg:
+        if not any(abs(float(d) - o) < 1e-9 for o in out):
+            out.append(float(d))
+    return tuple(out)
+
+
+def _race(problem: _Problem, settings: FitSettings, begin: Start, rng: np.random.Generator, t0: float,
+          moved: str) -> FitResult:
+    """A generic fit's race: one search from the start and one from each re-posing of it turned by
+    ``settings.race_deg`` (degrees of yaw about the face centroid, positive further in the direction the
+    start's face turns, negative back towards frontal), each in a box of the start's half-widths and on
+    an even share of the budget left after the start; the result whose plain objective summed over
+    every camera is lowest wins (ties: the earlier). Meant for a landmarker's yaw bias on strongly
+    turned faces (5-15 degrees on studio faces: over-turned where the camera sees the face at about 30
+    degrees, under-turned near profile), more than the search box around one start spans; each search
+    gets a smaller share of the budget. The warps of every search are counted; the result keeps the
+    start before any re-posing (``start_x``, ``start_pose``)."""
+    n_c = problem.tables.n_params
+    x0 = np.atleast_2d(begin.seed)[0]
+    toward = 1.0 if x0[n_c + YAW_GENE] >= 0 else -1.0
+    offsets = race_offsets(settings)
+    share = max((problem.budget - begin.warps) // len(offsets), settings.pop_size * len(problem.cameras))
+    whole = start.search_box(problem.model, problem.cameras, None, use_detector=False,
+                             depth=x0.size == n_c + 7)
+    sub = replace(problem, budget=int(share))
+    best, spent = None, begin.warps
+    for d in offsets:
+        x = x0 if d == 0.0 else plausible.turned(problem.tables, x0, toward * np.radians(d))[0]
+        box = whole.around(x, begin.half_width)
+        cand = replace(begin, box=box, seed=np.clip(x, box.low, box.high), warps=0)
+        res = _result(sub, settings, cand, _search(sub, settings, cand, rng), t0, moved)
+        spent += res.warps
+        if best is None or float(np.sum(res.errors)) < float(np.sum(best.errors)):
+            best = res
+    first = _start_x(begin, settings.pop_size)
+    return replace(best, warps=spent, seconds=time.perf_counter() - t0, start_x=first,
+                   start_pose=None if first is None else first[n_c:n_c + 6])
 
 
 @dataclass(frozen=True, eq=False)
@@ -491,7 +553,8 @@ def _result(problem: _Problem, settings: FitSettings, begin: Start, run: _Search
                      front_size=front_size, history=run.history,
                      tz=float(best[n_c + 6]) if depth else 0.0, depth_gene=depth,
                      start_pose=_start_pose(begin, n_c, settings.pop_size),
-                     rejected=run.rejected + int(bool(moved)), check=run.reason or moved)
+                     rejected=run.rejected + int(bool(moved)), check=run.reason or moved,
+                     start_x=_start_x(begin, settings.pop_size))
 
 
 def _start_pose(begin: Start, n_c: int, pop_size: int) -> np.ndarray | None:
@@ -502,6 +565,16 @@ def _start_pose(begin: Start, n_c: int, pop_size: int) -> np.ndarray | None:
     pose = np.atleast_2d(seed)[0, n_c:n_c + 6].copy()
     pose.setflags(write=False)
     return pose
+
+
+def _start_x(begin: Start, pop_size: int) -> np.ndarray | None:
+    """The start's chromosome, or None for a start spread uniformly over a box."""
+    seed = np.asarray(begin.seed, dtype=np.float64)
+    if seed.ndim == 2 and len(seed) >= pop_size:
+        return None
+    x = np.atleast_2d(seed)[0].copy()
+    x.setflags(write=False)
+    return x
 
 
 def _best_multi(F: np.ndarray, rank: np.ndarray) -> int:

@@ -138,98 +138,60 @@ def _geometry_one(shape, pose, K, Rc, tc, centre, triangles, lm, vis, world, dep
 _BORDER_MARGIN = 1e-6
 
 
-@njit(cache=True, fastmath=True)
-def _texture_moments(G, M, shade_xy, out):  # pragma: no cover
-    """The sums over pixels of [g, gx, gy, m, mx, my, gg, mm, gm] into out (9,) float64, where
-    G (n_px,) float64 is the sampled image (0 outside the mask) and M (n_px,) float32 the model texture
-    times the mask. Reassociated (vectorised) sums: the order of additions is free here."""
-    a_g = 0.0
-    a_gx = 0.0
-    a_gy = 0.0
-    a_m = 0.0
-    a_mx = 0.0
-    a_my = 0.0
-    a_gg = 0.0
-    a_mm = 0.0
-    a_gm = 0.0
-    for p in range(G.shape[0]):
-        g = G[p]
-        m = np.float64(M[p])
-        sx = shade_xy[p, 0]
-        sy = shade_xy[p, 1]
-        a_g += g
-        a_gx += g * sx
-        a_gy += g * sy
-        a_m += m
-        a_mx += m * sx
-        a_my += m * sy
-        a_gg += g * g
-        a_mm += m * m
-        a_gm += g * m
-    out[0] = a_g
-    out[1] = a_gx
-    out[2] = a_gy
-    out[3] = a_m
-    out[4] = a_mx
-    out[5] = a_my
-    out[6] = a_gg
-    out[7] = a_mm
-    out[8] = a_gm
-
-
 @njit(cache=True, fastmath=False)
-def population_numba(images, C, P, shape_mean, shape_basis, Ks, Rs, ts, centres, tex_mean, tex_basis,
-                     triangles, pixel_xy, shade_xy, tri_start, bary_affine, tri_bbox, tri_moments, out,
-                     lm_out):  # pragma: no cover
-    """The fused kernel for a population in every camera at once: images (n_cam, H, W) float32, Ks, Rs
-    (n_cam, 3, 3), ts, centres (n_cam, 3); out (n, n_cam, N_MOMENTS) gets the sums in
-    ``objective.MOMENTS`` order, lm_out (n_cam, n, 68, 2). The model texture is made once per
-    chromosome and shared by the cameras; a visible triangle whose warped pixel box lies inside the
-    image takes its mask moments from ``tri_moments`` and samples without bounds checks; the texture
-    moments are summed in a second, vectorised pass over the sampled pixels."""
+def population_numba(images, C, P, shape_mean, shape_basis, Ks, Rs, ts, centres, textures, soa, triangles,
+                     tri_start, bary_affine, tri_bbox, tri_moments, out, lm_out):  # pragma: no cover
+    """The fused kernel for a population in every camera at once: images (n_cam, H, W) float32, C (n, n_C),
+    P (n, 7), Ks, Rs (n_cam, 3, 3), ts, centres (n_cam, 3), textures (n, n_px) float32 the model textures
+    M(C) (made for the whole population by one matrix product, shared by the cameras), soa (4, n_px) the
+    pixels' [x, y, sx, sy] rows; out (n, n_cam, N_MOMENTS) gets the sums in ``objective.MOMENTS`` order,
+    lm_out (n_cam, n, 68, 2). A visible triangle whose warped pixel box lies inside the image takes its
+    mask moments from ``tri_moments`` and samples without bounds checks (through an unsigned flat index);
+    one that crosses the image border takes the per-pixel checks.
+    """
     n = C.shape[0]
-    n_c = C.shape[1]
     n_cam, h, w = images.shape
-    n_px = tex_mean.shape[0]
     n_tri = triangles.shape[0]
     xmax = w - 1.0
     ymax = h - 1.0
     lo = _BORDER_MARGIN
     vis = np.empty(n_tri, dtype=np.bool_)
-    M = np.empty(n_px, dtype=np.float32)
-    Mw = np.empty(n_px, dtype=np.float32)
-    G = np.empty(n_px)
-    tex = np.empty(9)
     n_pts = shape_mean.shape[0]
     shape = np.empty((n_pts, 3))
     world = np.empty((n_pts, 3))
     depth = np.empty(n_pts)
+    flat = images.reshape(n_cam, h * w)
+    one = np.uint64(1)
+    uw = np.uint64(w)
+    uw1 = np.uint64(w + 1)
     for i in range(n):
         _shape_one(C[i], shape_mean, shape_basis, shape)
-        for p in range(n_px):
-            M[p] = tex_mean[p]
-        for j in range(n_c):
-            cj = np.float32(C[i, j])
-            for p in range(n_px):
-                M[p] += cj * tex_basis[j, p]
+        M = textures[i]
         for k in range(n_cam):
-            image = images[k]
             lm = lm_out[k, i]
             _geometry_one(shape, P[i], Ks[k], Rs[k], ts[k], centres[k], triangles, lm, vis, world, depth)
+            image = images[k]
+            img = flat[k]
             a_n = 0.0
             a_x = 0.0
             a_y = 0.0
             a_xx = 0.0
             a_xy = 0.0
             a_yy = 0.0
+            t_m = 0.0
+            t_mx = 0.0
+            t_my = 0.0
+            t_mm = 0.0
+            b_g = 0.0
+            b_gx = 0.0
+            b_gy = 0.0
+            b_gg = 0.0
+            b_gm = 0.0
             for t in range(n_tri):
+                if not vis[t]:
+                    continue
                 s0 = tri_start[t]
                 s1 = tri_start[t + 1]
-                if not vis[t]:
-                    for p in range(s0, s1):
-                        G[p] = 0.0
-                        Mw[p] = 0.0
-                    continue
                 a00 = 0.0
                 a01 = 0.0
                 a02 = 0.0
@@ -262,51 +224,70 @@ def population_numba(images, C, P, shape_mean, shape_basis, Ks, Rs, ts, centres,
                     a_xy += tri_moments[t, 4]
                     a_yy += tri_moments[t, 5]
                     for p in range(s0, s1):
-                        x = pixel_xy[p, 0]
-                        y = pixel_xy[p, 1]
+                        x = soa[0, p]
+                        y = soa[1, p]
                         u = a00 * x + a01 * y + a02
                         v = a10 * x + a11 * y + a12
-                        x0 = int(u)
+                        x0 = int(u)  # u, v > 0 inside the image: truncation is the floor
                         y0 = int(v)
-                        fx = u - x0
-                        fy = v - y0
-                        v00 = image[y0, x0]
-                        v01 = image[y0, x0 + 1]
-                        v10 = image[y0 + 1, x0]
-                        v11 = image[y0 + 1, x0 + 1]
-                        top = v00 + (v01 - v00) * fx
-                        G[p] = top + ((v10 + (v11 - v10) * fx) - top) * fy
-                        Mw[p] = M[p]
+                        ffx = u - x0
+                        ffy = v - y0
+                        # an unsigned index spares numba's negative-index wraparound
+                        c = np.uint64(y0 * w + x0)
+                        v00 = img[c]
+                        v01 = img[c + one]
+                        v10 = img[c + uw]
+                        v11 = img[c + uw1]
+                        top = v00 + (v01 - v00) * ffx
+                        g = top + ((v10 + (v11 - v10) * ffx) - top) * ffy
+                        m = np.float64(M[p])
+                        sx = soa[2, p]
+                        sy = soa[3, p]
+                        t_m += m
+                        t_mx += m * sx
+                        t_my += m * sy
+                        t_mm += m * m
+                        b_g += g
+                        b_gx += g * sx
+                        b_gy += g * sy
+                        b_gg += g * g
+                        b_gm += g * m
                     continue
                 for p in range(s0, s1):
-                    x = pixel_xy[p, 0]
-                    y = pixel_xy[p, 1]
+                    x = soa[0, p]
+                    y = soa[1, p]
                     u = a00 * x + a01 * y + a02
                     v = a10 * x + a11 * y + a12
                     if not (u >= 0.0 and u <= xmax and v >= 0.0 and v <= ymax):
-                        G[p] = 0.0
-                        Mw[p] = 0.0
                         continue
                     x0 = min(int(u), w - 2)
                     y0 = min(int(v), h - 2)
-                    fx = u - x0
-                    fy = v - y0
+                    ffx = u - x0
+                    ffy = v - y0
                     v00 = image[y0, x0]
                     v01 = image[y0, x0 + 1]
                     v10 = image[y0 + 1, x0]
                     v11 = image[y0 + 1, x0 + 1]
-                    top = v00 + (v01 - v00) * fx
-                    G[p] = top + ((v10 + (v11 - v10) * fx) - top) * fy
-                    Mw[p] = M[p]
-                    sx = shade_xy[p, 0]
-                    sy = shade_xy[p, 1]
+                    top = v00 + (v01 - v00) * ffx
+                    g = top + ((v10 + (v11 - v10) * ffx) - top) * ffy
+                    m = np.float64(M[p])
+                    sx = soa[2, p]
+                    sy = soa[3, p]
                     a_n += 1.0
                     a_x += sx
                     a_y += sy
                     a_xx += sx * sx
                     a_xy += sx * sy
                     a_yy += sy * sy
-            _texture_moments(G, Mw, shade_xy, tex)
+                    t_m += m
+                    t_mx += m * sx
+                    t_my += m * sy
+                    t_mm += m * m
+                    b_g += g
+                    b_gx += g * sx
+                    b_gy += g * sy
+                    b_gg += g * g
+                    b_gm += g * m
             o = out[i, k]
             o[0] = a_n
             o[1] = a_x
@@ -314,5 +295,12 @@ def population_numba(images, C, P, shape_mean, shape_basis, Ks, Rs, ts, centres,
             o[3] = a_xx
             o[4] = a_xy
             o[5] = a_yy
-            for q in range(9):
-                o[6 + q] = tex[q]
+            o[6] = b_g
+            o[7] = b_gx
+            o[8] = b_gy
+            o[9] = t_m
+            o[10] = t_mx
+            o[11] = t_my
+            o[12] = b_gg
+            o[13] = t_mm
+            o[14] = b_gm

@@ -18,11 +18,11 @@ pixels scores ``PENALTY + (min_visible - fraction) / min_visible``, worse than a
 
 One *warp* is one chromosome sampled in one camera; :class:`Evaluation` reports how many were done.
 
-The default ("numba") kernel evaluates a population in all cameras in one call: the model texture is
-made once per chromosome and shared by the cameras; a visible triangle whose warped pixel box lies
-inside the image adds its precomputed mask moments and samples without bounds checks; the texture
-moments are summed in a second, vectorised pass; the errors are finished in compiled code (both
-compiled kernels are in :mod:`facecast.fit.kernels`). The numpy
+The default ("numba") kernel evaluates a population in all cameras in one call: the population's model
+textures are one matrix product, shared by the cameras; a visible triangle whose warped pixel box lies
+inside the image adds its precomputed mask moments and samples without bounds checks, summing the
+moments as it samples; the errors are finished in compiled code (both compiled kernels are in
+:mod:`facecast.fit.kernels`). The numpy
 kernel (and :func:`reference_errors`, a plain loop through the model) are the references it is tested
 against. :func:`subsample_tables` gives a sparser pixel grid for cheaper warps (tracking).
 """
@@ -55,7 +55,8 @@ class KernelTables:
     scaled to unit variance, the coordinates of the shading plane (see ``detrend``); tri_bbox: (n_tri, 4)
     [x_min, x_max, y_min, y_max] of each triangle's reference pixels (an affine warp maps the pixels
     inside the warped box); tri_moments: (n_tri, 6) each triangle's sums of [1, x, y, xx, xy, yy] over
-    its pixels' shading coordinates, the moments that depend on the mask alone.
+    its pixels' shading coordinates, the moments that depend on the mask alone; soa: (4, n_px) the rows
+    [x, y, shade x, shade y] of pixel_xy and shade_xy, the rows the fused kernel reads.
     """
 
     n_params: int
@@ -72,6 +73,7 @@ class KernelTables:
     shade_xy: np.ndarray
     tri_bbox: np.ndarray
     tri_moments: np.ndarray
+    soa: np.ndarray
 
     @classmethod
     def from_model(cls, model) -> KernelTables:
@@ -110,10 +112,16 @@ class KernelTables:
                       tex_basis=np.ascontiguousarray(tex_basis[:, order]).astype(np.float32),
                       triangles=tri, pixel_xy=np.ascontiguousarray(np.asarray(ref.pixel_xy)[order]),
                       tri_start=tri_start, bary_affine=bary_affine, order=order,
-                      shade_xy=np.ascontiguousarray(shade_xy), tri_bbox=tri_bbox, tri_moments=tri_moments)
+                      shade_xy=np.ascontiguousarray(shade_xy), tri_bbox=tri_bbox, tri_moments=tri_moments,
+                      soa=_soa(pxy, shade_xy))
         for a in arrays.values():
             a.setflags(write=False)
         return cls(n_params=n_c, n_pixels=int(ref.n_pixels), **arrays)
+
+
+def _soa(pxy: np.ndarray, shade_xy: np.ndarray) -> np.ndarray:
+    """(4, n_px) float64 rows [x, y, shade x, shade y]."""
+    return np.ascontiguousarray(np.vstack([pxy.T, shade_xy.T]), dtype=np.float64)
 
 
 def _triangle_sums(pxy: np.ndarray, shade_xy: np.ndarray, tri_start: np.ndarray
@@ -161,7 +169,7 @@ def subsample_tables(tables: KernelTables, step: int) -> KernelTables:
     arrays = dict(tex_mean=np.ascontiguousarray(tables.tex_mean[keep]),
                   tex_basis=np.ascontiguousarray(tables.tex_basis[:, keep]), pixel_xy=pxy,
                   tri_start=tri_start, order=np.ascontiguousarray(tables.order[keep]), shade_xy=shade_xy,
-                  tri_bbox=tri_bbox, tri_moments=tri_moments)
+                  tri_bbox=tri_bbox, tri_moments=tri_moments, soa=_soa(pxy, shade_xy))
     for a in arrays.values():
         a.setflags(write=False)
     out = replace(tables, n_pixels=int(keep.sum()), **arrays)
@@ -314,16 +322,19 @@ def camera_errors(tables: KernelTables, image, camera: Camera, X, min_visible: f
 
 def fused_moments(tables: KernelTables, images: np.ndarray, cameras: Sequence[Camera], X: np.ndarray
                   ) -> np.ndarray:
-    """The fused kernel's moments: images (n_cam, H, W) float32, X (n, d) -> (n, n_cam, N_MOMENTS)."""
+    """The fused kernel's moments: images (n_cam, H, W) float32, X (n, d) -> (n, n_cam, N_MOMENTS).
+
+    The population's model textures M(C) are one matrix product (:func:`model_texture`), shared by the
+    cameras."""
     C, P = split(X, tables.n_params)
     n_cam = len(cameras)
     out = np.empty((len(X), n_cam, N_MOMENTS))
     lm = np.empty((n_cam, len(X), tables.shape_mean.shape[0], 2))
     Ks, Rs, ts, centres = _camera_arrays(tuple(cameras))
-    population_numba(images, np.ascontiguousarray(C), P, tables.shape_mean, tables.shape_basis, Ks, Rs, ts,
-                     centres, tables.tex_mean, tables.tex_basis, tables.triangles, tables.pixel_xy,
-                     tables.shade_xy, tables.tri_start, tables.bary_affine, tables.tri_bbox,
-                     tables.tri_moments, out, lm)
+    C = np.ascontiguousarray(C)
+    population_numba(images, C, P, tables.shape_mean, tables.shape_basis, Ks, Rs, ts, centres,
+                     model_texture(tables, C), tables.soa, tables.triangles, tables.tri_start,
+                     tables.bary_affine, tables.tri_bbox, tables.tri_moments, out, lm)
     return out
 
 

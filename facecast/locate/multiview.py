@@ -188,6 +188,63 @@ class _Problem:
             out.append(z)
         return np.concatenate(out)
 
+    def jacobian(self, v: np.ndarray, z_fixed: np.ndarray | None = None) -> np.ndarray:
+        """The residuals' derivatives in v, analytic: (n_residuals, v.size), the rows of :meth:`residuals`."""
+        C, s, world = self.unpack(v, z_fixed)
+        turned = (world - np.array([v[3], v[4], v[6]])) / s  # R @ shape(C), one row per point
+        cp, sp, cy, sy = np.cos(v[0]), np.sin(v[0]), np.cos(v[1]), np.sin(v[1])
+        cr, sr = np.cos(v[2]), np.sin(v[2])
+        rx = np.array([[1.0, 0.0, 0.0], [0.0, cp, -sp], [0.0, sp, cp]])
+        ry = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
+        rz = np.array([[cr, -sr, 0.0], [sr, cr, 0.0], [0.0, 0.0, 1.0]])
+        drx = np.array([[0.0, 0.0, 0.0], [0.0, -sp, -cp], [0.0, cp, -sp]])
+        dry = np.array([[-sy, 0.0, cy], [0.0, 0.0, 0.0], [-cy, 0.0, -sy]])
+        drz = np.array([[-sr, -cr, 0.0], [cr, -sr, 0.0], [0.0, 0.0, 0.0]])
+        R = rz @ ry @ rx
+        local = turned @ R  # shape(C)
+        n_pts = world.shape[0]
+        free = z_fixed is None
+        n_var = v.size
+        # d world / d v: (n_pts, 3, n_var)
+        dw = np.zeros((n_pts, 3, n_var))
+        for i, dR in enumerate((rz @ ry @ drx, rz @ dry @ rx, drz @ ry @ rx)):
+            dw[:, :, i] = s * local @ dR.T
+        dw[:, 0, 3] = 1.0
+        dw[:, 1, 4] = 1.0
+        dw[:, :, 5] = s * turned
+        dw[:, 2, 6] = 1.0
+        if free:
+            # (n_c, n_pts, 3) basis scaled by c_std, rotated and scaled
+            dw[:, :, 7:] = np.transpose(s * (self.basis * self.c_std[:, None, None]) @ R.T, (1, 2, 0))
+        rows = []
+        for view in self.views:
+            cam = view.camera
+            pc = cam.to_camera(world)
+            z = pc[:, 2]
+            K = cam.K
+            # the pixel's gradient in camera coordinates, carried back to world coordinates: (n_pts, 2, 3)
+            grad = np.zeros((n_pts, 2, 3))
+            grad[:, 0, 0] = K[0, 0] / z
+            grad[:, 0, 1] = K[0, 1] / z
+            grad[:, 0, 2] = -(K[0, 0] * pc[:, 0] + K[0, 1] * pc[:, 1]) / z ** 2
+            grad[:, 1, 1] = K[1, 1] / z
+            grad[:, 1, 2] = -K[1, 1] * pc[:, 1] / z ** 2
+            gw = grad @ cam.R
+            J = (gw[:, :, :, None] * dw[:, None, :, :]).sum(axis=2)  # (n_pts, 2, n_var)
+            J *= (np.sqrt(view.weights) / view.scale)[:, None, None]
+            J[~(z > 1e-6)] = 0.0  # behind the camera: a constant residual
+            rows.append(J.reshape(2 * n_pts, n_var))
+        st = self.settings
+        prior = np.zeros((2, n_var))
+        prior[0, 5] = 1.0 / st.scale_sigma
+        prior[1, 0] = PIVOT_BEHIND_FACE * cy * sp / st.depth_sigma
+        prior[1, 1] = PIVOT_BEHIND_FACE * sy * cp / st.depth_sigma
+        prior[1, 6] = 1.0 / st.depth_sigma
+        rows.append(prior)
+        if free:
+            rows.append(np.hstack([np.zeros((self.n_c, 7)), np.eye(self.n_c)]))
+        return np.vstack(rows)
+
     def camera_errors(self, world: np.ndarray, views: Sequence[_View]) -> dict[int, tuple[float, float]]:
         """Per camera index: (RMS pixel error over its weighted points, that over its box diagonal)."""
         out = {}
@@ -256,12 +313,13 @@ def _fit_subset(problem: _Problem, settings: MultiViewSettings) -> tuple[np.ndar
     best = None
     for yaw in settings.yaws_deg:
         v0 = np.array([0.0, np.radians(yaw), 0.0, centroid[0], centroid[1], 0.0, centroid[2]])
-        r = least_squares(problem.residuals, v0, args=(zeros,), loss="soft_l1", f_scale=settings.f_scale,
-                          max_nfev=settings.max_nfev, x_scale=[0.3, 0.3, 0.3, 0.02, 0.02, 0.1, 0.02])
+        r = least_squares(problem.residuals, v0, jac=problem.jacobian, args=(zeros,), loss="soft_l1",
+                          f_scale=settings.f_scale, max_nfev=settings.max_nfev,
+                          x_scale=[0.3, 0.3, 0.3, 0.02, 0.02, 0.1, 0.02])
         if best is None or r.cost < best.cost:
             best = r
     v0 = np.concatenate([best.x, zeros])
-    r = least_squares(problem.residuals, v0, loss="soft_l1", f_scale=settings.f_scale,
+    r = least_squares(problem.residuals, v0, jac=problem.jacobian, loss="soft_l1", f_scale=settings.f_scale,
                       max_nfev=settings.max_nfev,
                       x_scale=np.concatenate([[0.3, 0.3, 0.3, 0.02, 0.02, 0.1, 0.02], np.ones(problem.n_c)]))
     v = r.x
