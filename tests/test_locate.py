@@ -411,3 +411,56 @@ def test_fused_inner_points_beat_dlibs_on_studio_frames(dlib_localiser, fused_lo
         inner_d = np.linalg.norm(d[17:] - truth[17:], axis=1).mean() / iod
         inner_f = np.linalg.norm(f[17:] - truth[17:], axis=1).mean() / iod
         assert inner_f < inner_d, sample.name
+
+
+def test_fused_second_pass_places_the_crops_with_the_first_pass_points(fused_localiser):
+    """passes=2: the net's first crops are placed by dlib's points, the second ones by the fused points of
+    the first pass, and the result fuses the second pass's net points with dlib's (not with the first
+    pass's fused points); passes=1 places the crops by dlib's points only."""
+    from dataclasses import replace
+
+    from facecast.locate.backend_fused import FusedLocaliser, fuse
+
+    image, truth = photo("takeo")
+    placed = []
+
+    def net_points(rgb, reference):
+        placed.append(np.array(reference))
+        return np.asarray(reference) + 3.0  # a net that always answers 3 px right and down of its crop
+
+    for passes in (1, 2):
+        loc = FusedLocaliser(replace(fused_localiser.settings, passes=passes), dlib=fused_localiser.dlib)
+        loc.net_points = net_points
+        placed.clear()
+        out = loc.fused_points(image, truth)
+        assert len(placed) == passes
+        np.testing.assert_array_equal(placed[0], truth)
+        first = fuse(truth, truth + 3.0, 0.5)
+        if passes == 1:
+            np.testing.assert_allclose(out, first)
+        else:
+            np.testing.assert_allclose(placed[1], first)
+            np.testing.assert_allclose(out, fuse(truth, first + 3.0, 0.5))
+            np.testing.assert_allclose(out[17:] - truth[17:], 2.25)
+            np.testing.assert_array_equal(out[:17], truth[:17])
+
+
+def test_fused_second_pass_helps_on_studio_frames(dlib_localiser, fused_localiser, studio_frames):
+    """Frontal studio frames with exact truth (not tuned on): placing the net's crops by the first pass's
+    fused points gives inner points (brows, nose, eyes, mouth) no further from the truth, over the frames,
+    than placing them by dlib's points alone."""
+    from dataclasses import replace
+
+    from facecast.locate.backend_fused import FusedLocaliser
+
+    one = FusedLocaliser(replace(fused_localiser.settings, passes=1), dlib=fused_localiser.dlib)
+    assert fused_localiser.settings.passes == 2
+    errors = {1: [], 2: []}
+    for sample in studio_frames:
+        truth = sample.landmarks2d
+        iod = np.linalg.norm(truth[45] - truth[36])
+        d = dlib_localiser.locate(sample.image)[0].points
+        for passes, loc in ((1, one), (2, fused_localiser)):
+            p = loc.fused_points(sample.image, d)
+            errors[passes].append(np.linalg.norm(p[17:] - truth[17:], axis=1).mean() / iod)
+    assert np.mean(errors[2]) <= np.mean(errors[1])

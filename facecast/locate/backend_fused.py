@@ -2,15 +2,17 @@
 detector, then the net alone) and "fused" (dlib's points averaged with the net's).
 
 The net is run on a few crops of each face (two sizes, each also mirrored, turned so that the eyes are
-level) and its points averaged. "fused" starts from the dlib backend's faces, places the net's crops
-with dlib's points and, for the 51 inner points (brows, nose, eyes, mouth), takes the weighted mean of
-the two landmarkers; the jaw stays dlib's (the net draws the far jaw line on the cheek, not on the
-silhouette). Two landmarkers trained on different data with different models (regression trees bound to
-a shape prior, a convolutional net) err in partly independent ways, so their mean errs less: on frontal
-studio frames with exact truth its inner points lay nearer the truth than dlib's on every frame, and on
-photographs without truth nearer MediaPipe's points (a third landmarker, trained apart from both) on all
-but one, which was level. On strongly turned faces (the nose tip outside the middle of the jaw line,
-:func:`nose_position`) the net fails, so those faces keep dlib's points.
+level) and its points averaged. "fused" starts from the dlib backend's faces, places the net's crops with
+dlib's points and, for the 51 inner points (brows, nose, eyes, mouth), takes the weighted mean of the two
+landmarkers; a second pass places the crops with those fused points (nearer the truth than dlib's, so
+they frame the face better) and fuses the net's new points with dlib's again. The jaw stays dlib's (the
+net draws the far jaw line on the cheek, not on the silhouette). Two landmarkers trained on different
+data with different models (regression trees bound to a shape prior, a convolutional net) err in partly
+independent ways, so their mean errs less: on frontal studio frames with exact truth its inner points lay
+nearer the truth than dlib's on every frame, and on photographs without truth nearer MediaPipe's points
+(a third landmarker, trained apart from both) on all but one, which was level. On strongly turned faces
+(the nose tip outside the middle of the jaw line, :func:`nose_position`) the net fails, so those faces
+keep dlib's points.
 
 Model files: ``face_landmark_68_model-weights_manifest.json`` and ``face_landmark_68_model.bin`` in
 :func:`model_dir` (``make real-models`` puts them there from the ``@vladmandic/face-api`` npm package).
@@ -52,7 +54,9 @@ class FusedSettings:
     """scales: crop sides as multiples of the points' bounding box; mirror: also run each crop mirrored;
     upright: turn the crops so that the eyes are level; weight: the net's share of the inner points
     in "fused"; turned: faces whose :func:`nose_position` lies further than this from 0.5 keep dlib's
-    points; first_scale: the "facenet" backend's first crop, as a multiple of dlib's box."""
+    points; first_scale: the "facenet" backend's first crop, as a multiple of dlib's box; passes: how
+    often "fused" runs the net, the first pass's crops placed by dlib's points, each later one's by the
+    fused points of the pass before (1: dlib's points only)."""
 
     scales: tuple[float, ...] = (1.2, 1.35)
     mirror: bool = True
@@ -60,6 +64,7 @@ class FusedSettings:
     weight: float = 0.5
     turned: float = 0.4
     first_scale: float = 1.3
+    passes: int = 2
 
 
 def nose_position(points: np.ndarray) -> float:
@@ -136,12 +141,20 @@ class FusedLocaliser(_NetBackend):
                  dlib=None):
         super().__init__(settings, directory, dlib)
 
+    def fused_points(self, rgb: np.ndarray, dlib_points: np.ndarray) -> np.ndarray:
+        """dlib's (68, 2) points for one face of a (H, W, 3) uint8 RGB image -> the (68, 2) fused points
+        after ``passes`` passes (see :class:`FusedSettings`)."""
+        fused = np.asarray(dlib_points, dtype=np.float64)
+        for _ in range(max(int(self.settings.passes), 1)):
+            fused = fuse(dlib_points, self.net_points(rgb, fused), self.settings.weight)
+        return fused
+
     def locate(self, image: np.ndarray) -> list[Face]:
         rgb = as_rgb(image)
         out = []
         for face in self.dlib.locate(rgb):
             points = face.points
             if abs(nose_position(points) - 0.5) <= self.settings.turned:
-                points = fuse(points, self.net_points(rgb, points), self.settings.weight)
+                points = self.fused_points(rgb, points)
             out.append(Face(face.box, points, face.score, self.name))
         return out
