@@ -5,7 +5,8 @@
 #
 # The enrolment's sizes can be shrunk for a quick try (the defaults are full size), and the synthetic
 # gamer's frame rate lowered for a slow machine (its scripted performance lasts 10 s, then loops):
-#   FACECAST_ENROL_K=8 FACECAST_ENROL_HDB_FRAMES=80 FACECAST_ENROL_BUDGET=0 FACECAST_FPS=10 docker compose up
+#   FACECAST_ENROL_K=8 FACECAST_ENROL_HDB_FRAMES=80 FACECAST_ENROL_BUDGET=0 FACECAST_ENROL_FOLLOW=10 \
+#   FACECAST_FPS=10 docker compose up
 
 x-facecast: &facecast
   image: facecast:latest
@@ -39,7 +40,8 @@ services:
     command: ["enroll", "gamer", "--player", "gamer", "--synthetic", "--avatars", "cartoon",
               "--avatars-dir", "/data/avatars", "--profiles", "/data/profiles", "--cache", "/data/cache",
               "--k", "${FACECAST_ENROL_K:-28}", "--hdb-frames", "${FACECAST_ENROL_HDB_FRAMES:-4000}",
-              "--budget", "${FACECAST_ENROL_BUDGET:-6000}", "--if-missing", "--quiet"]
+              "--budget", "${FACECAST_ENROL_BUDGET:-6000}", "--follow-frames", "${FACECAST_ENROL_FOLLOW:-200}",
+              "--if-missing", "--quiet"]
 
   analyzer:
     <<: *facecast

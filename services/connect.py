@@ -1,12 +1,15 @@
-"""Opening a service's zenoh session so that the service can still be stopped: short connection
-attempts in a loop that says what it waits for, instead of one ``zenoh.open`` that waits forever in
-native code, where neither SIGTERM nor Ctrl-C reach the Python signal handlers."""
+"""Services that can be stopped: opening a service's zenoh session in short connection attempts in a
+loop that says what it waits for, instead of one ``zenoh.open`` that waits forever in native code,
+where neither SIGTERM nor Ctrl-C reach the Python signal handlers; and stop signals that also
+abandon a long piece of work (a fit that takes seconds) instead of waiting for it to end."""
 
 from __future__ import annotations
 
+import contextlib
+import signal
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 import zenoh
 
@@ -55,3 +58,52 @@ def open_session_waiting(make_config: Callable[[float], zenoh.Config], stop: thr
             return None
         return session
     return None
+
+
+class Interrupted(BaseException):
+    """Raised inside :meth:`StopSignals.interruptible` by SIGINT or SIGTERM: the work in the block is
+    abandoned. A BaseException, as KeyboardInterrupt is, so that no ``except Exception`` swallows it."""
+
+
+class StopSignals:
+    """SIGINT and SIGTERM set ``stop`` (installed on construction, in the main thread). While the main
+    thread is inside :meth:`interruptible`, the signal also raises :class:`Interrupted` there, so that
+    a step that takes seconds (a first fit on a loaded machine) does not hold the stop up; outside it,
+    the loops see ``stop`` between steps."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self, stop: threading.Event | None = None) -> None:
+        self.stop = stop if stop is not None else threading.Event()
+        self._inside = False
+        self.previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+
+    def _handle(self, signum: int, frame) -> None:
+        self.stop.set()
+        if self._inside:
+            self._inside = False
+            raise Interrupted(signal.Signals(signum).name)
+
+    @contextlib.contextmanager
+    def interruptible(self) -> Iterator[None]:
+        """A block that a stop signal abandons by raising :class:`Interrupted` (raised at once when a
+        stop was already asked for)."""
+        if self.stop.is_set():
+            raise Interrupted("stop requested")
+        self._inside = True
+        try:
+            yield
+        finally:
+            self._inside = False
+
+    def wrap(self, work: Callable) -> Callable:
+        """``work`` called inside :meth:`interruptible`."""
+        def call(*args, **kwargs):
+            with self.interruptible():
+                return work(*args, **kwargs)
+        return call
+
+    def restore(self) -> None:
+        """Put back the handlers that were there before."""
+        for s, handler in self.previous.items():
+            signal.signal(s, handler)

@@ -18,6 +18,7 @@ import zenoh
 
 from facecast.cliargs import DEFAULT_ENDPOINT
 from facecast.errors import DataError, NetworkError, UsageError
+from facecast.memory import MemoryReleaser
 from facecast.net import free_port
 
 from .access import add_secure_arguments, secure_router_file
@@ -71,8 +72,9 @@ def run_router(config: zenoh.Config, stop: threading.Event,
         log.info("zenoh router %s listening on %s", session.zid(), ", ".join(endpoints))
         if on_ready is not None:
             on_ready(endpoints)
+        releaser = MemoryReleaser()  # a router runs for days: freed memory goes back once a minute
         while not stop.wait(0.2):
-            pass
+            releaser.maybe()
 
 
 class RouterThread:

@@ -220,12 +220,15 @@ def test_a_truncated_recording_replays_up_to_the_tear(tmp_path):
     sub = watcher.subscribe("facecast/again/*/frame")
     presence = watcher.watch("facecast/again/*/online")
     seen_profile = []
+    now = [0.0]  # the replay's clock moves only when it sleeps, so it sleeps before every later frame
 
     def sleep(dt):  # a renderer asks for the profile while the replay runs
+        now[0] += dt
         if not seen_profile:
             seen_profile.append(watcher.get(profile_key("again", "alice")))
 
-    counts = replay(rec, shared_bus(source), ReplayOptions(session="again", speed=1000.0), sleep=sleep)
+    counts = replay(rec, shared_bus(source), ReplayOptions(session="again", speed=1000.0), sleep=sleep,
+                    clock=lambda: now[0])
     got = sub.drain()
     recorded = [decode_frame(r.payload, profile.ranges) for r in rec.records if r.kind == "frame"]
     replayed = [decode_frame(m.payload, profile.ranges) for m in got]

@@ -75,6 +75,18 @@ def test_an_unreadable_avatar_and_a_missing_model_file_fail(ready, tmp_path, mon
     monkeypatch.setattr(backend_dlib, "predictor_path", missing)
     (check,) = run_checks(dataclasses.replace(ready, checks=("models",))).checks
     assert not check.ok and "dlib" in check.detail and "make setup" in check.fix
+    assert "facenet" not in check.detail and "real-models" not in check.fix
+
+
+def test_the_nets_missing_weights_fail_the_models_check(ready, tmp_path, monkeypatch):
+    from facecast.locate import backend_fused
+
+    (check,) = run_checks(dataclasses.replace(ready, checks=("models",))).checks
+    assert check.ok and "facenet" in check.detail, check
+    monkeypatch.setenv(backend_fused.MODEL_ENV, str(tmp_path / "no-net"))
+    (check,) = run_checks(dataclasses.replace(ready, checks=("models",))).checks
+    assert not check.ok and "facenet" in check.detail and "no-net" in check.detail
+    assert "make real-models" in check.fix and "make setup" not in check.fix
 
 
 def test_the_command_exits_1_and_prints_the_fix_when_something_is_wrong(tmp_path):

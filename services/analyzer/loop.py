@@ -17,6 +17,8 @@ from typing import Any
 import numpy as np
 
 from facecast.capture.sources import Capture
+from facecast.memory import MemoryReleaser
+from services.connect import Interrupted
 
 log = logging.getLogger("facecast.analyzer")
 
@@ -57,11 +59,15 @@ def run_loop(source: Iterable[Capture], step: Callable[[Capture, Any], Any],
     reinitialised = 0
     prior = None
     seq = 0
+    releaser = MemoryReleaser()  # an analyzer runs for days: freed memory goes back once a minute
     for capture in source:
         if stop is not None and stop.is_set():
             break
         t0 = time.perf_counter()
-        result = step(capture, prior)
+        try:
+            result = step(capture, prior)
+        except Interrupted:  # a stop signal abandoned this step
+            break
         fit_ms.append((time.perf_counter() - t0) * 1000.0)
         mode = str(getattr(result, "mode", "moaam"))
         modes[mode] += 1
@@ -71,6 +77,7 @@ def run_loop(source: Iterable[Capture], step: Callable[[Capture, Any], Any],
         if on_frame is not None:
             on_frame(seq, capture, result)
         seq += 1
+        releaser.maybe()
         now = time.monotonic()
         if now - last_log >= log_every_s:
             recent = fit_ms[-50:]

@@ -5,8 +5,6 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import signal
-import threading
 from pathlib import Path
 
 import cv2
@@ -104,7 +102,7 @@ def analyzer(parser):
         from enroll.profile import default_profiles_dir, load_profile
         from protocol.keys import validate_id
         from protocol.limits import ProtocolError
-        from services.connect import open_session_waiting
+        from services.connect import StopSignals, open_session_waiting
         from services.zenoh_bus import ZenohBus, zenoh_config
 
         from .service import AnalyzerService
@@ -120,9 +118,8 @@ def analyzer(parser):
         profile = load_profile(args.profiles or default_profiles_dir(), args.player)
         rng = np.random.default_rng(args.seed)
         source, cameras = _source(args, rng)
-        stop = threading.Event()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+        signals = StopSignals()  # a stop abandons a fit in progress: the first can take seconds
+        stop = signals.stop
         endpoints = connect_endpoints(args.connect)
         session = open_session_waiting(
             lambda timeout: zenoh_config(connect=endpoints, mode="client", user=args.user,
@@ -140,7 +137,7 @@ def analyzer(parser):
                 print(f"analyzer: player {args.player!r} in session {args.session!r}, "
                       f"{len(cameras)} cameras, {service.model.n_params} appearance parameters, "
                       f"{len(encode_size(service))} bytes per frame", flush=True)
-                stats = run_loop(source, service.step, service.send, stop=stop,
+                stats = run_loop(source, signals.wrap(service.step), service.send, stop=stop,
                                  max_frames=args.frames, on_frame=recorder)
                 summary = {"frames": stats.frames, "fps": stats.fps,
                            "fit_ms_median": stats.fit_ms_median, "modes": stats.modes,

@@ -32,8 +32,8 @@ ROOT = Path(__file__).resolve().parents[2]
 ROUTER_IMAGE = "eclipse/zenoh"
 # The enrolment shrunk, and the synthetic gamer slowed, through the variables the file passes through
 # (full size and 25 fps by default).
-SMALL = {"FACECAST_ENROL_K": "8", "FACECAST_ENROL_HDB_FRAMES": "80", "FACECAST_ENROL_BUDGET": "0",
-         "FACECAST_FPS": "10"}
+SMALL = {"FACECAST_ENROL_K": "8", "FACECAST_ENROL_FOLLOW": "10", "FACECAST_ENROL_HDB_FRAMES": "80",
+         "FACECAST_ENROL_BUDGET": "0", "FACECAST_FPS": "10"}
 SCRIPT_FRAMES = 100  # the synthetic analyzer's script: 10 s at 10 fps, looped without --frames
 VARIABLE = re.compile(r"\$\{(\w+)(?::-([^}]*))?\}")
 
