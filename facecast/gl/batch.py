@@ -24,7 +24,7 @@ import numpy as np
 from ..errors import RenderError
 from ..geometry import Camera
 from ..mesh import Mesh
-from .render import Light, Renderer, default_renderer, projection_matrix
+from .render import LIGHT_TERMS, Light, Renderer, default_renderer, projection_matrix
 
 
 def incidence(faces: np.ndarray, n_vertices: int, dtype=np.float64):
@@ -128,17 +128,7 @@ class NormalMap:
         return N / norm
 
 
-# The Blinn-Phong terms of facecast.gl.render's fragment shader, (diffuse, specular) at a world point
-# whose unit normal n faces the eye's side; evaluated per pixel, or per vertex for small tiles.
-_LIGHT_TERMS = """
-vec2 light_terms(vec3 n, vec3 world) {
-    vec3 l = normalize(u_light_dir);
-    vec3 e = normalize(u_eye - world);
-    float diffuse = max(dot(n, l), 0.0);
-    vec3 h = normalize(l + e);
-    return vec2(diffuse, diffuse > 0.0 ? u_specular * pow(max(dot(n, h), 0.0), 24.0) : 0.0);
-}"""
-
+# The tile shaders light with render's LIGHT_TERMS, per pixel, or per vertex for small tiles.
 _TILE_VERTEX_SHADER = """
 #version 330
 uniform sampler2D u_motion;   // per tile a row of texels: scale * R rows with t, placement
@@ -231,8 +221,8 @@ void main() {
 }
 """
 
-_TILE_VERTEX_SHADER = _TILE_VERTEX_SHADER.replace("LIGHT_TERMS", _LIGHT_TERMS)
-_TILE_FRAGMENT_SHADER = _TILE_FRAGMENT_SHADER.replace("LIGHT_TERMS", _LIGHT_TERMS)
+_TILE_VERTEX_SHADER = _TILE_VERTEX_SHADER.replace("LIGHT_TERMS", LIGHT_TERMS)
+_TILE_FRAGMENT_SHADER = _TILE_FRAGMENT_SHADER.replace("LIGHT_TERMS", LIGHT_TERMS)
 
 _GL_CLIP_DISTANCE0 = 0x3000
 _MOTION_TEXELS = 4

@@ -42,6 +42,17 @@ void main() {
 }
 """
 
+# Blinn-Phong of a unit normal at a world point: (diffuse, specular); the one lighting function of
+# every shader here (the single renders and the batched tiles), spliced in where LIGHT_TERMS stands.
+LIGHT_TERMS = """
+vec2 light_terms(vec3 n, vec3 world) {
+    vec3 l = normalize(u_light_dir);
+    vec3 e = normalize(u_eye - world);
+    float diffuse = max(dot(n, l), 0.0);
+    vec3 h = normalize(l + e);
+    return vec2(diffuse, diffuse > 0.0 ? u_specular * pow(max(dot(n, h), 0.0), 24.0) : 0.0);
+}"""
+
 _FRAGMENT_SHADER = """
 #version 330
 uniform sampler2D u_tex;
@@ -58,22 +69,21 @@ in float v_camz;
 layout(location = 0) out vec4 f_color;
 // Camera z, interpolated perspective-correctly: the exact depth of the surface on the pixel's ray.
 layout(location = 1) out float f_camz;
+LIGHT_TERMS
 void main() {
     vec3 n = normalize(v_normal);
     // Back faces show through openings (the mouth interior); light them from their own side.
     if (!gl_FrontFacing) n = -n;
-    vec3 l = normalize(u_light_dir);
-    vec3 e = normalize(u_eye - v_world);
-    float diffuse = max(dot(n, l), 0.0);
-    vec3 h = normalize(l + e);
-    float spec = diffuse > 0.0 ? u_specular * pow(max(dot(n, h), 0.0), 24.0) : 0.0;
+    vec2 terms = light_terms(n, v_world);
+    float diffuse = terms.x;
+    float spec = terms.y;
     // Textures are uploaded top row first; uv has v = 1 at the top row.
     vec3 albedo = texture(u_tex, vec2(v_uv.x, 1.0 - v_uv.y)).rgb;
     vec3 c = albedo * (u_ambient + u_intensity * diffuse) * u_light_color + spec * u_light_color;
     f_color = vec4(clamp(c, 0.0, 1.0), 1.0);
     f_camz = v_camz;
 }
-"""
+""".replace("LIGHT_TERMS", LIGHT_TERMS)
 
 
 @dataclass(frozen=True)
