@@ -429,7 +429,9 @@ def test_fused_second_pass_places_the_crops_with_the_first_pass_points(fused_loc
         return np.asarray(reference) + 3.0  # a net that always answers 3 px right and down of its crop
 
     for passes in (1, 2):
-        loc = FusedLocaliser(replace(fused_localiser.settings, passes=passes), dlib=fused_localiser.dlib)
+        # the fixed mean: this fake net's 3 px offset would otherwise raise its share (net_share)
+        loc = FusedLocaliser(replace(fused_localiser.settings, passes=passes, net_error=None),
+                             dlib=fused_localiser.dlib)
         loc.net_points = net_points
         placed.clear()
         out = loc.fused_points(image, truth)
@@ -464,3 +466,94 @@ def test_fused_second_pass_helps_on_studio_frames(dlib_localiser, fused_localise
             p = loc.fused_points(sample.image, d)
             errors[passes].append(np.linalg.norm(p[17:] - truth[17:], axis=1).mean() / iod)
     assert np.mean(errors[2]) <= np.mean(errors[1])
+
+
+def test_net_share_follows_the_gap_between_the_two_landmarkers():
+    """The net's share: the fixed weight while the inner points agree, 1 - (net_error / gap)**2 once the
+    gap is larger (dlib's part of it dominates), the fixed weight again past the outlier bound, and
+    always the fixed weight with net_error=None."""
+    from facecast.locate.backend_fused import FusedSettings, inner_gap, net_share
+
+    _, truth = photo("takeo")
+    iod = np.linalg.norm(truth[45] - truth[36])
+    e = FusedSettings().net_error
+    assert e is not None and FusedSettings().weight == 0.5
+
+    def shifted(gap):  # the inner points moved by gap * iod, the jaw left alone
+        out = truth.copy()
+        out[17:, 0] += gap * iod
+        return out
+
+    assert inner_gap(truth, shifted(0.06)) == pytest.approx(0.06)
+    assert inner_gap(truth, shifted(0.0)) == 0.0
+    assert net_share(truth, shifted(0.0), 0.5, e) == 0.5
+    assert net_share(truth, shifted(1.2 * e), 0.5, e) == 0.5           # 1 - 1/1.44 < 0.5
+    assert net_share(truth, shifted(2.0 * e), 0.5, e) == pytest.approx(0.75)
+    assert net_share(truth, shifted(2.9 * e), 0.5, e) == pytest.approx(1 - 1 / 2.9 ** 2)
+    assert net_share(truth, shifted(3.1 * e), 0.5, e) == 0.5           # an outlier: one of them failed
+    assert net_share(truth, shifted(3.1 * e), 0.5, e, outlier=4.0) == pytest.approx(1 - 1 / 3.1 ** 2)
+    assert net_share(truth, shifted(2.0 * e), 0.5, None) == 0.5
+    assert net_share(truth, shifted(2.0 * e), 0.8, e) == 0.8
+    with pytest.raises(ValueError, match="net_error"):
+        net_share(truth, shifted(0.06), 0.5, 0.0)
+
+
+@pytest.fixture(scope="module")
+def fixed_fused_localiser(fused_localiser):
+    from dataclasses import replace
+
+    from facecast.locate.backend_fused import FusedLocaliser
+
+    return FusedLocaliser(replace(fused_localiser.settings, net_error=None), dlib=fused_localiser.dlib)
+
+
+def test_adaptive_share_on_real_photographs(fused_localiser, fixed_fused_localiser):
+    """einstein (small, tilted, brows raised: dlib and the net far apart) gets a larger net share and lies
+    nearer the truth than with the fixed mean, within the 5 % goal; on lenna and takeo the two agree, so
+    the points are the fixed mean's."""
+    def largest(loc, image):  # what facecast fit takes (einstein's photograph has other face-like boxes)
+        return max(loc.locate(image), key=lambda f: f.area).points
+
+    image, truth = photo("einstein")
+    adaptive = metrics.nme(largest(fused_localiser, image), truth)
+    fixed = metrics.nme(largest(fixed_fused_localiser, image), truth)
+    assert adaptive < fixed and adaptive <= 0.05, (adaptive, fixed)
+    for name in ("lenna", "takeo"):
+        image, _ = photo(name)
+        np.testing.assert_allclose(largest(fused_localiser, image), largest(fixed_fused_localiser, image),
+                                   atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def other_studio_frames(tmp_path_factory):
+    """Frontal studio frames with exact truth of a seed used neither for net_error nor for the mapping
+    table, on which dlib and the net lie far enough apart for the adaptive share to act."""
+    from facecast.studio.datasets import DatasetOptions, read_dataset, write_dataset
+
+    out = tmp_path_factory.mktemp("studio-share")
+    write_dataset(out, DatasetOptions("learning", seed=3, identities=2, expressions=2, width=640, height=480),
+                  quiet=True)
+    return [s for s in read_dataset(out) if s.view == "frontal"]
+
+
+def test_adaptive_share_is_no_worse_on_studio_frames(dlib_localiser, fused_localiser, fixed_fused_localiser,
+                                                     other_studio_frames):
+    """Frontal studio frames with exact truth (net_error was measured on another seed): the adaptive share
+    moves the inner points on some frames, and over the frames they lie no further from the truth than the
+    fixed mean's."""
+    from facecast.locate.backend_fused import net_share
+
+    errors = {"adaptive": [], "fixed": []}
+    shares = []
+    s = fused_localiser.settings
+    for sample in other_studio_frames:
+        truth = sample.landmarks2d
+        iod = np.linalg.norm(truth[45] - truth[36])
+        d = dlib_localiser.locate(sample.image)[0].points
+        net = fused_localiser.net_points(sample.image, d)
+        shares.append(net_share(d, net, s.weight, s.net_error, s.outlier))
+        for key, loc in (("adaptive", fused_localiser), ("fixed", fixed_fused_localiser)):
+            p = loc.fused_points(sample.image, d)
+            errors[key].append(np.linalg.norm(p[17:] - truth[17:], axis=1).mean() / iod)
+    assert len(shares) >= 3 and max(shares) > s.weight, shares
+    assert np.mean(errors["adaptive"]) <= np.mean(errors["fixed"]), errors

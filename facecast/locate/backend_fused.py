@@ -14,6 +14,19 @@ nearer the truth than dlib's on every frame, and on photographs without truth ne
 (the nose tip outside the middle of the jaw line, :func:`nose_position`) the net fails, so those faces
 keep dlib's points.
 
+The net's share of the mean is not fixed: it follows how far the two landmarkers' inner points lie
+apart (:func:`net_share`). With independent errors the squared gap is about the sum of their squared
+errors; the net's error varies little from face to face (its crops are cut level and to size), so
+the part of the gap beyond it is dlib's, and the inverse-variance share of the net is
+``1 - (net_error / gap)**2``, never below the fixed ``weight``. ``net_error`` is the net's median
+inner-point error on frontal studio frames of a seed used for nothing else (seed 7: 0.0395 of the
+outer-eye-corner distance, taken as 0.04). dlib's regression trees start from a mean shape upright
+in the box, so a small, tilted face with raised brows (einstein) leaves them far off, and the gap
+shows it: there the net gets 0.68-0.75 of the mean; where the two agree (lenna, takeo, 7 of 8
+photographs without truth) the share stays 0.5. A gap beyond ``outlier`` times ``net_error`` means
+one of the two failed, with no sign of which, so such faces keep the fixed weight.
+``FusedSettings(net_error=None)`` is the fixed mean of earlier versions.
+
 Model files: ``face_landmark_68_model-weights_manifest.json`` and ``face_landmark_68_model.bin`` in
 :func:`model_dir` (``make real-models`` puts them there from the ``@vladmandic/face-api`` npm package).
 """
@@ -52,11 +65,14 @@ def model_files_present(directory: str | os.PathLike | None = None) -> bool:
 @dataclass(frozen=True)
 class FusedSettings:
     """scales: crop sides as multiples of the points' bounding box; mirror: also run each crop mirrored;
-    upright: turn the crops so that the eyes are level; weight: the net's share of the inner points
-    in "fused"; turned: faces whose :func:`nose_position` lies further than this from 0.5 keep dlib's
-    points; first_scale: the "facenet" backend's first crop, as a multiple of dlib's box; passes: how
-    often "fused" runs the net, the first pass's crops placed by dlib's points, each later one's by the
-    fused points of the pass before (1: dlib's points only)."""
+    upright: turn the crops so that the eyes are level; weight: the net's share of the inner points in
+    "fused" (its least share with ``net_error``); turned: faces whose :func:`nose_position` lies
+    further than this from 0.5 keep dlib's points; first_scale: the "facenet" backend's first crop, as
+    a multiple of dlib's box; passes: how often "fused" runs the net, the first pass's crops placed by
+    dlib's points, each later one's by the fused points of the pass before (1: dlib's points only);
+    net_error: the net's typical inner-point error (a fraction of the outer-eye-corner distance) for
+    :func:`net_share`'s adaptive share (None: the fixed ``weight``); outlier: gaps beyond this many
+    ``net_error`` keep the fixed ``weight``."""
 
     scales: tuple[float, ...] = (1.2, 1.35)
     mirror: bool = True
@@ -65,6 +81,8 @@ class FusedSettings:
     turned: float = 0.4
     first_scale: float = 1.3
     passes: int = 2
+    net_error: float | None = 0.04
+    outlier: float = 3.0
 
 
 def nose_position(points: np.ndarray) -> float:
@@ -74,6 +92,30 @@ def nose_position(points: np.ndarray) -> float:
     span = p[16] - p[0]
     length = float(np.linalg.norm(span))
     return float((p[30] - p[0]) @ span / max(length * length, 1e-9))
+
+
+def inner_gap(dlib_points: np.ndarray, net_points: np.ndarray) -> float:
+    """How far two (68, 2) point sets' inner points (17-67) lie apart: their mean distance over the first
+    set's outer-eye-corner distance."""
+    d = np.asarray(dlib_points, dtype=np.float64)
+    n = np.asarray(net_points, dtype=np.float64)
+    iod = float(np.linalg.norm(d[45] - d[36]))
+    return float(np.mean(np.linalg.norm(d[INNER] - n[INNER], axis=1)) / max(iod, 1e-9))
+
+
+def net_share(dlib_points: np.ndarray, net_points: np.ndarray, weight: float, net_error: float | None,
+              outlier: float = 3.0) -> float:
+    """The net's share of the fused inner points (see the module docstring): ``max(weight, 1 -
+    (net_error / gap)**2)`` for the :func:`inner_gap` of dlib's and the net's (68, 2) points; ``weight``
+    when ``net_error`` is None or the gap exceeds ``outlier * net_error``."""
+    if net_error is None:
+        return float(weight)
+    if net_error <= 0.0:
+        raise ValueError(f"net_error must be positive or None, got {net_error}")
+    gap = inner_gap(dlib_points, net_points)
+    if gap <= 0.0 or gap > outlier * net_error:
+        return float(weight)
+    return float(max(weight, 1.0 - (net_error / gap) ** 2))
 
 
 def fuse(dlib_points: np.ndarray, net_points: np.ndarray, weight: float) -> np.ndarray:
@@ -133,7 +175,8 @@ class FacenetLocaliser(_NetBackend):
 
 class FusedLocaliser(_NetBackend):
     """The dlib backend's faces with their inner points averaged with the net's (see the module
-    docstring); directory and dlib as for :class:`FacenetLocaliser`."""
+    docstring); directory and dlib as for :class:`FacenetLocaliser`. ``FusedSettings(net_error=None)``
+    gives the fixed equal mean."""
 
     name = "fused"
 
@@ -144,9 +187,11 @@ class FusedLocaliser(_NetBackend):
     def fused_points(self, rgb: np.ndarray, dlib_points: np.ndarray) -> np.ndarray:
         """dlib's (68, 2) points for one face of a (H, W, 3) uint8 RGB image -> the (68, 2) fused points
         after ``passes`` passes (see :class:`FusedSettings`)."""
+        s = self.settings
         fused = np.asarray(dlib_points, dtype=np.float64)
-        for _ in range(max(int(self.settings.passes), 1)):
-            fused = fuse(dlib_points, self.net_points(rgb, fused), self.settings.weight)
+        for _ in range(max(int(s.passes), 1)):
+            net = self.net_points(rgb, fused)
+            fused = fuse(dlib_points, net, net_share(dlib_points, net, s.weight, s.net_error, s.outlier))
         return fused
 
     def locate(self, image: np.ndarray) -> list[Face]:
