@@ -86,6 +86,7 @@ class FitBenchOptions:
     localiser: str = "mediapipe"
     landmark_weight: float | None = None
     race: tuple[float, ...] | None = None
+    position_weight: float | None = None
     tracking: bool = True
     fresh: bool = False
 
@@ -203,6 +204,8 @@ def fit_settings(o: FitBenchOptions):
     over["reject_flips"] = o.check
     if o.landmark_weight is not None:
         over["landmark_weight"] = float(o.landmark_weight)
+    if o.position_weight is not None:
+        over["position_weight"] = float(o.position_weight)
     if o.race is not None:
         over["race_deg"] = tuple(float(d) for d in o.race)
     moaam = FitSettings(mode="moaam", budget_warps=o.budget, depth=o.depth, init=o.init, detrend=o.detrend,
@@ -216,7 +219,7 @@ def cell_settings(o: FitBenchOptions) -> dict:
     """What identifies a cell's figures (and its cache entry)."""
     keys = ("seed", "rig_angle", "noise", "background", "identities", "frames", "learning_identities",
             "expressions", "budget", "soaam_budget", "depth", "init", "detrend", "operators", "check",
-            "localiser", "landmark_weight", "race")
+            "localiser", "landmark_weight", "race", "position_weight")
     return {k: getattr(o, k) for k in keys}
 
 
@@ -278,7 +281,7 @@ def rotation_error(angles_a, angles_b) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def _failure(i: int, o: FitBenchOptions, sample, res, gm: float, gx: float, theta_th_deg: float,
+def failure_record(i: int, o: FitBenchOptions, sample, res, gm: float, gx: float, theta_th_deg: float,
              tables=None) -> dict:
     """One failed MOAAM frame: pose, region, cause and stage ("start": the start itself was off, its
     GTE_mean in the centre camera above FAIL_GTE (``gte_start``, with ``tables`` and the start's
@@ -401,7 +404,7 @@ def fit_cell(o: FitBenchOptions, model, tables, work: Path, out: Path, rng: np.r
                               int(res.warps), yaw, res.region))
         gm_m, gx_m = rows["moaam"][-1][:2]
         if gm_m > FAIL_GTE:
-            failures.append(_failure(i, o, centre, res_m, gm_m, gx_m, theta, tables))
+            failures.append(failure_record(i, o, centre, res_m, gm_m, gx_m, theta, tables))
         marks = [(truth, (0, 0, 255)), (pred_s, (255, 128, 0)), (pred_m, (0, 255, 0))]
         tiles.append((gm_m, i, _draw(imgs[1], marks, f"yaw {yaw:+.0f} {res_m.region} {gm_m:.2f}")))
     cell: dict = {"settings": cell_settings(o)}
@@ -668,6 +671,10 @@ def fit(parser: argparse.ArgumentParser):
     parser.add_argument("--landmark-weight", type=float, default=None,
                         help="weight of the localiser's landmarks in the search objective with --init "
                              "landmarks (0: the photometric objective alone; default: the fitter's)")
+    parser.add_argument("--position-weight", type=float, default=None,
+                        help="weight of the position prior with --init landmarks: the head's centroid kept "
+                             "near the multi-view start's where every camera sees the face from the side "
+                             "(0: off; default: the fitter's)")
     parser.add_argument("--race", type=comma_list(float), default=None,
                         help="yaw offsets (degrees; negative: back towards frontal) of the generic fit's "
                              "race: searches from the start and from it re-posed by each, the best by the "

@@ -17,8 +17,11 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from bench.fit import (
+    FAIL_GTE,
     FitBenchOptions,
     cached_dataset,
+    failure_record,
+    failure_summary,
     frames_by_index,
     frontal_d_eye,
     generic_model,
@@ -38,8 +41,9 @@ class StudioSweepOptions:
     model's training set; budget: MOAAM warps per frame; backends: localisers scored on the centre camera;
     start_backend: the localiser whose left and right landmarks start MOAAM (None: the first of
     ``backends`` that works, "aam" excluded); landmark_weight: the landmarks MOAAM's landmark anchor
-    (FitSettings.landmark_weight; None: the fitter's default, 0: the photometric search alone); work: the
-    dataset and model cache (shared with bench fit)."""
+    (FitSettings.landmark_weight; None: the fitter's default, 0: the photometric search alone);
+    position_weight: the position prior of MOAAM from landmarks (FitSettings.position_weight; None: the
+    fitter's default); work: the dataset and model cache (shared with bench fit)."""
 
     seeds: tuple[int, ...] = (0, 1)
     rig_angles: tuple[float, ...] = (25.0, 40.0)
@@ -52,6 +56,7 @@ class StudioSweepOptions:
     backends: tuple[str, ...] = BACKENDS
     start_backend: str | None = None
     landmark_weight: float | None = None
+    position_weight: float | None = None
     work: str = ".cache/bench-fit"
 
 
@@ -109,6 +114,7 @@ def sweep_run(seed: int, rig_angle: float, o: StudioSweepOptions, rng: np.random
 
     from facecast.fit.fitter import FitSettings, fit_frame, project_result
     from facecast.fit.objective import KernelTables
+    from facecast.fit.switch import threshold_angle
     from facecast.studio.datasets import DatasetOptions, read_dataset
 
     work = Path(o.work)
@@ -136,7 +142,9 @@ def sweep_run(seed: int, rig_angle: float, o: StudioSweepOptions, rng: np.random
     if starter is not None:
         rows.update({"moaam_landmarks": [], "multiview_start": []})
     start_cams: list[int] = []
-    for views in frames:
+    failures: list[dict] = []
+    theta = float(np.degrees(threshold_angle([frames[0]["left"].camera, frames[0]["right"].camera])))
+    for i, views in enumerate(frames):
         left, centre, right = views["left"], views["centre"], views["right"]
         truth, norm, yaw = centre.landmarks2d, frontal_d_eye(centre), float(np.degrees(centre.yaw))
         for name, loc in localisers.items():
@@ -156,10 +164,15 @@ def sweep_run(seed: int, rig_angle: float, o: StudioSweepOptions, rng: np.random
         fit = FitSettings(mode="moaam", budget_warps=o.budget, depth=True, init="landmarks")
         if o.landmark_weight is not None:
             fit = replace(fit, landmark_weight=float(o.landmark_weight))
+        if o.position_weight is not None:
+            fit = replace(fit, position_weight=float(o.position_weight))
         res = fit_frame(model, imgs, pair, rng=rng, tables=tables, landmarks=found, settings=fit)
         pred = project_result(tables, res, centre.camera)
         rows["moaam_landmarks"].append((*_scores(pred, truth, norm), res.seconds * 1e3 + locate_ms, res.warps,
                                         yaw))
+        gm, gx = rows["moaam_landmarks"][-1][:2]
+        if gm > FAIL_GTE:
+            failures.append(failure_record(i, fo, centre, res, gm, gx, theta, tables))
         if any(f is not None for f in found):
             from facecast.locate.multiview import multiview_start
 
@@ -174,6 +187,8 @@ def sweep_run(seed: int, rig_angle: float, o: StudioSweepOptions, rng: np.random
            "unavailable": unavailable, "methods": {k: _summarise(v) for k, v in rows.items()}}
     if starter is not None:
         out["start_cameras"] = {str(n): int(start_cams.count(n)) for n in (0, 1, 2)}
+        out["failures"] = failures
+        out["failure_summary"] = failure_summary(failures)
     return out
 
 

@@ -111,3 +111,66 @@ def test_cameras_at_a_slant_are_trusted_less(model, tables, rig):
     some = anchor_costs(tables, x[None], pair, anchor.trusted(np.array([0.5, 0.0])), (0, 1))[0]
     np.testing.assert_allclose(some, [0.5 * full[0], 0.0])
     assert anchor.trusted(np.array([0.5, 0.0])).cameras == (0,)
+
+
+def test_the_position_prior_is_least_at_the_start_and_grows_with_a_shift(model, tables):
+    from facecast.fit.anchor import PositionPrior, position_costs, profile_gain
+
+    x = _truth(model, 85.0)
+    n_c = model.n_params
+    prior = PositionPrior.from_chromosome(tables, x, sigma=0.005, gain=1.0)
+    X = np.vstack([x, x, x])
+    X[1, n_c + 3] += 0.005  # one sigma to the side
+    X[2, n_c + 3] += 0.02  # four
+    cost = position_costs(tables, X, prior)
+    np.testing.assert_allclose(cost[0], 0.0, atol=1e-9)
+    np.testing.assert_allclose(cost[1], np.sqrt(2.0) - 1.0, rtol=1e-6)
+    assert cost[2] > cost[1]
+    half = PositionPrior.from_chromosome(tables, x, sigma=0.005, gain=0.5)
+    np.testing.assert_allclose(position_costs(tables, X, half), 0.5 * cost)
+    # it only counts where every camera sees the face from the side
+    assert profile_gain(np.array([10.0, 70.0])) == profile_gain(np.array([-60.0, 100.0])) == 0.0
+    assert profile_gain(np.array([75.0, 95.0])) == profile_gain(np.array([-80.0, -110.0])) == 1.0
+    assert profile_gain(np.array([-67.5, 80.0])) == pytest.approx(0.5)
+    assert profile_gain(np.array([])) == 0.0
+    with pytest.raises(UsageError, match="slants"):
+        profile_gain(np.array([float("nan"), 80.0]))
+    with pytest.raises(UsageError, match="sigma"):
+        PositionPrior.from_chromosome(tables, x, sigma=0.0)
+    with pytest.raises(UsageError, match="position_weight"):
+        FitSettings(position_weight=-0.1)
+    with pytest.raises(UsageError, match="position_sigma"):
+        FitSettings(position_sigma=float("nan"))
+
+
+def test_the_position_prior_holds_a_profile_where_the_start_put_it_and_leaves_frontal_fits_alone(
+        model, tables, rig):
+    """A profile drawn; the landmarks come from the same pose moved
+    1.5 cm sideways. With a heavy prior the fit's centroid stays near the landmarks' one, without it the
+    images lead it back. A near-frontal face has no prior: the fit is the same with any weight."""
+    from facecast.fit.anchor import world_centroids
+
+    pair = [rig.cameras[0], rig.cameras[2]]
+    n_c = model.n_params
+
+    def fit(x, weight, shift=0.0):
+        frame = render_instance(model, x[:n_c], x[n_c:], rig.cameras, np.random.default_rng(3))
+        moved = x.copy()
+        moved[n_c + 3] += shift
+        points = [geometry(tables, moved[None], cam)[0][0] for cam in pair]
+        settings = FitSettings(init="landmarks", budget_warps=BUDGET, position_weight=weight)
+        res = fit_frame(model, [frame.images[0], frame.images[2]], pair, rng=np.random.default_rng(0),
+                        tables=tables, landmarks=points, settings=settings)
+        return res, world_centroids(tables, moved[None])[0], world_centroids(tables, x[None])[0]
+
+    side = _truth(model, 90.0, 2)
+    free, start_c, true_c = fit(side, 0.0, 0.015)
+    held, _, _ = fit(side, 20.0, 0.015)
+    c_free = world_centroids(tables, free.x[None])[0]
+    c_held = world_centroids(tables, held.x[None])[0]
+    assert np.linalg.norm(c_held - start_c) < np.linalg.norm(c_free - start_c)
+    assert np.linalg.norm(c_held - start_c) < 0.005
+    front = _truth(model, 10.0, 2)
+    a, _, _ = fit(front, 0.0)
+    b, _, _ = fit(front, 20.0)
+    np.testing.assert_array_equal(a.x, b.x)

@@ -140,3 +140,13 @@ def test_the_race_is_a_cell_setting():
     assert fit_settings(base)[0].race_deg == RACE_DEG  # the fitter's default
     assert fit_settings(raced)[0].race_deg == fit_settings(raced)[1].race_deg == (-10.0,)
     assert cell_settings(base) != cell_settings(raced)
+
+
+def test_the_position_prior_is_a_cell_setting():
+    from bench.fit import cell_settings, fit_settings
+    from facecast.fit.fitter import POSITION_WEIGHT
+
+    base, held = FitBenchOptions(), FitBenchOptions(position_weight=0.1)
+    assert fit_settings(base)[0].position_weight == POSITION_WEIGHT  # the fitter's default
+    assert fit_settings(held)[0].position_weight == fit_settings(held)[1].position_weight == 0.1
+    assert cell_settings(base) != cell_settings(held)

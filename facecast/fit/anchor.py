@@ -15,6 +15,13 @@ A landmarker's points grow unreliable as the face turns away from its camera (Me
 studio faces seen at 50-70 degrees was three to six times that of a near-frontal view), so each
 camera's term is scaled by its slant at the start (:func:`slant_trust`): in full up to SLANT_FULL_DEG,
 none from SLANT_NONE_DEG, linear between.
+
+At a profile the landmark anchor is off (no camera sees the face within 60 degrees on rigs up to
+30 degrees), and on studio profiles the photometric search then moves a good start's head about a
+centimetre backwards (towards the ear), a position every camera's objective scores better than the
+true one. The position prior (:class:`PositionPrior`) keeps the posed landmarks' world centroid near the
+start's there, gained by :func:`profile_gain` (every camera's slant at the start). On 40-degree rigs the
+near camera sees a profile at 50 degrees, and the prior stays off there, though the same drift was seen.
 """
 
 from __future__ import annotations
@@ -118,3 +125,61 @@ def slant_trust(slant_deg: np.ndarray) -> np.ndarray:
     SLANT_FULL_DEG, 0 from SLANT_NONE_DEG, linear between."""
     a = np.abs(np.asarray(slant_deg, dtype=np.float64))
     return np.clip((SLANT_NONE_DEG - a) / (SLANT_NONE_DEG - SLANT_FULL_DEG), 0.0, 1.0)
+
+
+# The position prior's 1σ: the landmark start's head centroid is triangulated from every camera, a few
+# millimetres off on studio faces, where the photometric search at a profile drifts by about a centimetre.
+POSITION_SIGMA_M = 0.005
+# The prior counts in full where every camera sees the start's face turned PROFILE_FULL_DEG or more from
+# it, not at all where one sees it within PROFILE_FROM_DEG (where the landmark anchor may trust it), linear
+# between (in the most frontal camera's slant).
+PROFILE_FROM_DEG = 60.0
+PROFILE_FULL_DEG = 75.0
+
+
+@dataclass(frozen=True, eq=False)
+class PositionPrior:
+    """A soft prior on where the head is: centroid (3,) the world centroid of the start's landmarks
+    (metres); sigma: its 1σ (metres); gain: the weight it enters with, already scaled by how little the
+    cameras' landmarks are trusted (:func:`profile_gain`)."""
+
+    centroid: np.ndarray
+    sigma: float
+    gain: float
+
+    @classmethod
+    def from_chromosome(cls, tables: KernelTables, x: np.ndarray, sigma: float = POSITION_SIGMA_M,
+                        gain: float = 1.0) -> PositionPrior:
+        if not (np.isfinite(sigma) and sigma > 0):
+            raise UsageError(f"the position prior's sigma must be a positive length in metres, got {sigma!r}")
+        centroid = world_centroids(tables, np.atleast_2d(np.asarray(x, dtype=np.float64)))[0]
+        centroid.setflags(write=False)
+        return cls(centroid=centroid, sigma=float(sigma), gain=float(gain))
+
+
+def world_centroids(tables: KernelTables, X: np.ndarray) -> np.ndarray:
+    """(n, d) chromosomes -> (n, 3): the posed landmarks' centroid in world coordinates (metres)."""
+    C, P = split(X, tables.n_params)
+    world = pose_points(tables.shape_mean + np.tensordot(C, tables.shape_basis, axes=1), P)
+    return world.mean(axis=1)
+
+
+def position_costs(tables: KernelTables, X: np.ndarray, prior: PositionPrior) -> np.ndarray:
+    """The position prior's cost of a population (before its weight, after its gain): X (n, d) -> (n,),
+    ``gain · ρ(|c(x) - centroid| / sigma)`` with c(x) the posed landmarks' world centroid and ρ as in
+    :func:`anchor_costs`."""
+    X = np.atleast_2d(np.asarray(X, dtype=np.float64))
+    d2 = np.sum((world_centroids(tables, X) - prior.centroid) ** 2, axis=1) / prior.sigma ** 2
+    return prior.gain * (np.sqrt(1.0 + d2) - 1.0)
+
+
+def profile_gain(slant_deg: np.ndarray) -> float:
+    """How far every camera sees the face from the side, from the face's yaw relative to each camera
+    (degrees, :func:`facecast.locate.multiview.relative_yaws`): 0 where some camera sees it within
+    PROFILE_FROM_DEG, 1 where none sees it within PROFILE_FULL_DEG, linear between; 0 without cameras."""
+    a = np.abs(np.asarray(slant_deg, dtype=np.float64)).reshape(-1)
+    if a.size == 0:
+        return 0.0
+    if not np.all(np.isfinite(a)):
+        raise UsageError(f"the slants must be finite angles in degrees, got {slant_deg!r}")
+    return float(np.clip((a.min() - PROFILE_FROM_DEG) / (PROFILE_FULL_DEG - PROFILE_FROM_DEG), 0.0, 1.0))

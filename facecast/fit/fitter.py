@@ -30,7 +30,15 @@ import numpy as np
 from ..errors import UsageError
 from ..geometry import Camera
 from . import ga, nsga2, plausible, start
-from .anchor import LandmarkAnchor, anchor_costs, slant_trust
+from .anchor import (
+    POSITION_SIGMA_M,
+    LandmarkAnchor,
+    PositionPrior,
+    anchor_costs,
+    position_costs,
+    profile_gain,
+    slant_trust,
+)
 from .objective import KERNELS, KernelTables, evaluate, geometry, stack_images, subsample_tables
 from .start import SearchBox, Start
 from .switch import YAW_GENE, decide
@@ -55,6 +63,13 @@ LANDMARK_WEIGHT = 0.0
 # The race of generic fits from a coarse or landmarks start (FitSettings.race_deg): the yaw offsets,
 # degrees, of the further searches beside the one from the start itself.
 RACE_DEG: tuple[float, ...] = ()
+# The position prior's weight for fits from a landmarks start (FitSettings.position_weight). At 0.3 (1σ 5 mm)
+# on bench fit's noise-4 cells (3 identities, 10 frames) it changed no count on the 20 and 40 degree
+# cluttered cells of seeds 0-1 and moved seed 2's 25 degree cells from 26 to 29 (plain) and 25 to 28
+# (cluttered) of 30 frames within GTE 0.1; on the studio sweep (seeds 0-2, 38 frames a run) its 25 degree
+# runs went .974/.947/.895 -> 1.000/.974/.921 and its 40 degree runs stayed bit-exact (no camera sees a
+# profile past 60 degrees there). No measured cell or run got worse.
+POSITION_WEIGHT = 0.3
 SBX_OPS = ga.Operators(crossover_prob=0.9, mutation_prob=0.25, crossover="sbx", mutation="polynomial")
 
 
@@ -90,7 +105,7 @@ class FitSettings:
     pixel_step: the search samples every ``pixel_step``-th reference pixel (see
     :func:`objective.subsample_tables`; 2: half of them, each warp about twice as fast); the reported
     errors use all of them. refine: polish the best chromosome with a local search afterwards
-    (:func:`refine_local`; its warps are counted).
+    (:func:`refine_local`; its warps are counted); refine_iter: that search's iterations.
     ops: the reproduction operators, PAPER_OPS (two-point crossover, Gaussian mutation; the default: on
     the studio matrix SBX_OPS, simulated binary crossover with polynomial mutation, fitted no better,
     though it is far better on multimodal test problems such as ZDT4) or any :class:`ga.Operators`.
@@ -111,6 +126,13 @@ class FitSettings:
     fit's turned faces (|yaw| >= 50 degrees, seeds 0-1, 20 and 40 degree rigs, noise 4, cluttered) a race
     against -10 degrees put 0.78/0.78 of frames within GTE 0.1 in two cells against 0.89/0.72 with one
     search, and a race against -10 and +15 degrees 0.78/0.72.
+    position_weight, position_sigma: for a fit from a landmarks start with two or more cameras, the weight
+    of the position prior (:class:`anchor.PositionPrior`) added to each camera's search objective: the
+    posed landmarks' world centroid kept near the start's, 1σ ``position_sigma`` metres, counted only
+    where every camera sees the start's face from the side (:func:`anchor.profile_gain`).
+    At a profile the photometric search drifts the head about a centimetre backwards from a good start,
+    which every camera's objective scores better than the truth. Default POSITION_WEIGHT (0.3); 0: no prior,
+    the fit of earlier versions.
     """
 
     mode: str = "moaam"
@@ -130,9 +152,12 @@ class FitSettings:
     highpass: float | str | None = "auto"
     pixel_step: int = 1
     refine: bool = False
+    refine_iter: int = 8
     reject_flips: bool = False
     landmark_weight: float = LANDMARK_WEIGHT
     race_deg: tuple[float, ...] = RACE_DEG
+    position_weight: float = POSITION_WEIGHT
+    position_sigma: float = POSITION_SIGMA_M
 
     def __post_init__(self) -> None:
         if self.mode not in FIT_MODES:
@@ -143,11 +168,18 @@ class FitSettings:
             raise UsageError(f"kernel must be one of {KERNELS}, got {self.kernel!r}")
         if self.pop_size < 2:
             raise UsageError(f"population size must be at least 2, got {self.pop_size}")
+        if int(self.refine_iter) < 1:
+            raise UsageError(f"refine_iter must be at least 1, got {self.refine_iter}")
         if self.budget_warps is not None and int(self.budget_warps) < self.pop_size:
             raise UsageError(f"a budget of {int(self.budget_warps)} warps cannot evaluate one population of "
                              f"{self.pop_size}")
         if not (np.isfinite(self.landmark_weight) and self.landmark_weight >= 0):
             raise UsageError(f"landmark_weight must be a finite number >= 0, got {self.landmark_weight!r}")
+        if not (np.isfinite(self.position_weight) and self.position_weight >= 0):
+            raise UsageError(f"position_weight must be a finite number >= 0, got {self.position_weight!r}")
+        if not (np.isfinite(self.position_sigma) and self.position_sigma > 0):
+            raise UsageError(f"position_sigma must be a positive length in metres, got "
+                             f"{self.position_sigma!r}")
         object.__setattr__(self, "race_deg", tuple(float(d) for d in self.race_deg))
         if not all(np.isfinite(d) and abs(d) < 90.0 for d in self.race_deg):
             raise UsageError(f"race_deg must be yaw offsets in degrees between -90 and 90, got "
@@ -432,6 +464,9 @@ def _search(problem: _Problem, settings: FitSettings, begin: Start, rng: np.rand
     anchor = None
     if settings.landmark_weight > 0 and begin.landmarks is not None:
         anchor = _anchor(begin, n_c, cameras)
+    prior = None
+    if settings.position_weight > 0 and begin.landmarks is not None and len(cameras) > 1:
+        prior = _position_prior(problem.search_tables, begin, n_c, cameras, settings.position_sigma)
     rejected, reason = 0, ""
     init = nsga2.nsga2_init if multi else ga.ga_init
     state = init(box.low, box.high, pop_size, rng, seed=begin.seed, seed_sigma=begin.seed_sigma, ops=ops)
@@ -449,6 +484,8 @@ def _search(problem: _Problem, settings: FitSettings, begin: Start, rng: np.rand
         F = ev.F
         if anchor is not None:
             F = F + settings.landmark_weight * anchor_costs(problem.search_tables, X, cameras, anchor, active)
+        if prior is not None:
+            F = F + settings.position_weight * position_costs(problem.search_tables, X, prior)[:, None]
         if multi:
             state = nsga2.nsga2_tell(state, X, F)
             history.append(float(state.F.sum(axis=1).min()))
@@ -494,6 +531,21 @@ def _anchor(begin: Start, n_c: int, cameras) -> LandmarkAnchor:
     return LandmarkAnchor.from_landmarks(begin.landmarks).trusted(trust)
 
 
+def _position_prior(tables: KernelTables, begin: Start, n_c: int, cameras, sigma: float
+                    ) -> PositionPrior | None:
+    """The position prior of a landmarks start: the start's head centroid, gained by how far every
+    camera sees the start's face from the side (:func:`anchor.profile_gain`); None where some camera
+    sees it within PROFILE_FROM_DEG (gain 0)."""
+    from ..locate.multiview import relative_yaws
+
+    x0 = np.atleast_2d(begin.seed)[0]
+    tz = float(x0[n_c + 6]) if x0.size > n_c + 6 else 0.0
+    gain = profile_gain(relative_yaws(x0[n_c:n_c + 6], tz, cameras))
+    if gain <= 0:
+        return None
+    return PositionPrior.from_chromosome(tables, x0, sigma=sigma, gain=gain)
+
+
 def _check_search(problem: _Problem, settings: FitSettings, begin: Start, best: np.ndarray, images, cameras,
                   rng: np.random.Generator):
     """The plausibility check in the middle of a generic search: the best chromosome so far against its
@@ -531,7 +583,8 @@ def _result(problem: _Problem, settings: FitSettings, begin: Start, run: _Search
     warps = run.warps
     if settings.refine:
         best, used = refine_local(problem.search_tables, best, [problem.search_images[k] for k in run.active],
-                                  [cameras[k] for k in run.active], box, min_visible=settings.min_visible)
+                                  [cameras[k] for k in run.active], box, min_visible=settings.min_visible,
+                                  n_iter=int(settings.refine_iter))
         warps += used
     final = evaluate(tables, best[None], problem.images, cameras, settings.min_visible, settings.kernel,
                      settings.detrend)
