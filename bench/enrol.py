@@ -5,9 +5,11 @@ Per gamer (the plain studio gamer under "studio"; with --photo also the photogra
 under "photo"): the key expressions are rendered through the stereo pair, written to a capture folder
 and read back from it (enroll.captures), and enrolled with fine-tune none (the real-face localiser, the
 multi-view start and the generic MOAAM find the landmarks). Then a held-out performance of ``--frames``
-frames, whose yaw sweeps ``--yaw`` degrees either way, is tracked with the person-specific model (lost
-tracks re-initialised from the localiser's landmarks, and every CHECK_EVERY-th frame's track checked
-against them) and drives the avatar through the ATM.
+frames, whose yaw sweeps ``--yaw`` degrees either way, is tracked with the person-specific model (tracked
+fits on both cameras at every yaw, facecast.fit.tracker.TrackSettings.two_camera_deg, or with
+``--paper-switch`` the paper's MOO -> SOO switch; lost tracks re-initialised from the localiser's
+landmarks, and every CHECK_EVERY-th frame's track checked against them) and drives the avatar through the
+ATM.
 
 Figures: ``enrolment`` (the generic fits' landmark error on the captures against the truth, pixels and
 NME; the triangulated 3D shape against the studio's: point and depth error in mm), ``tracking``
@@ -55,7 +57,8 @@ class EnrolBench:
     yaw_deg: the sweep's amplitude; budget_warps: the generic fits' budget; avatar: the driven avatar;
     photo, pts: the photograph for the photo-real gamer (None: the plain studio gamer only);
     localiser: the facecast.locate backend of the enrolment and of the tracker's re-initialisations;
-    truth_enrolment: also track with a model enrolled from the captures' true landmarks."""
+    truth_enrolment: also track with a model enrolled from the captures' true landmarks;
+    two_camera_deg: the tracker's TrackSettings.two_camera_deg (None: the paper's MOO -> SOO switch)."""
 
     seed: int = 0
     k: int = 28
@@ -70,6 +73,7 @@ class EnrolBench:
     cache: Path | None = None
     quiet: bool = False
     truth_enrolment: bool = False
+    two_camera_deg: float | None = 90.0
 
 
 def sweep_pose(pivot: np.ndarray, yaw_deg: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -178,12 +182,14 @@ def run_gamer(cfg: EnrolBench, head, style, keys, am, avatar, cameras, work: Pat
 CHECK_EVERY = 5  # with a localiser, every CHECK_EVERY-th tracked frame is checked against its landmarks
 
 
-def bench_track_settings(landmarks: bool):
-    """The tracker's settings: with a localiser, re-initialisations from its landmarks and a check of the
+def bench_track_settings(landmarks: bool, two_camera_deg: float | None = EnrolBench.two_camera_deg):
+    """The tracker's settings: tracked fits on both cameras at every yaw (``two_camera_deg``; None: the
+    paper's MOO -> SOO switch); with a localiser, re-initialisations from its landmarks and a check of the
     track against them every CHECK_EVERY frames (facecast.fit.tracker.TrackSettings.check_every)."""
     from facecast.fit.tracker import TrackSettings
 
-    return TrackSettings(generic_init="landmarks", check_every=CHECK_EVERY) if landmarks else TrackSettings()
+    track = TrackSettings(two_camera_deg=two_camera_deg)
+    return replace(track, generic_init="landmarks", check_every=CHECK_EVERY) if landmarks else track
 
 
 def track_performance(cfg: EnrolBench, model, perf, centres, cameras, centre,
@@ -192,12 +198,12 @@ def track_performance(cfg: EnrolBench, model, perf, centres, cameras, centre,
     from enroll.gamer import gray
     from facecast.fit.fitter import project_result
     from facecast.fit.objective import KernelTables
-    from facecast.fit.tracker import check_due, track_frame
+    from facecast.fit.tracker import check_due, is_lost, track_frame
     from facecast.locate.multiview import landmarks_per_camera
     from facecast.progress import Progress
 
     tables = KernelTables.from_model(model)
-    track = bench_track_settings(localiser is not None)
+    track = bench_track_settings(localiser is not None, cfg.two_camera_deg)
     trng = np.random.default_rng([cfg.seed, 903])
     gm, gx, nme, ms, CG, reinit, prior = [], [], [], [], [], 0, None
     with Progress(len(perf), "tracking", quiet=cfg.quiet) as bar:
@@ -215,8 +221,7 @@ def track_performance(cfg: EnrolBench, model, perf, centres, cameras, centre,
             ms.append(res.seconds * 1e3)
             reinit += int(res.reinitialised)
             CG.append(np.asarray(res.C, dtype=np.float64))
-            lost = not np.isfinite(res.error) or res.error > track.lost_error
-            prior = None if lost else res
+            prior = None if is_lost(res, cameras, track) else res
             bar.advance()
     gm, gx = np.array(gm), np.array(gx)
     yaws = cfg.yaw_deg * np.sin(2 * np.pi * np.arange(len(perf)) / max(len(perf), 1))
@@ -293,6 +298,7 @@ def run_enrol(cfg: EnrolBench, photo_gamer=None) -> dict:
         gamers = {"photo": photo_gamer, **gamers}
     out: dict = {"seed": cfg.seed, "k": cfg.k, "hdb_frames": cfg.hdb_frames, "frames": cfg.frames,
                  "budget_warps": cfg.budget_warps, "localiser": cfg.localiser,
+                 "two_camera_deg": cfg.two_camera_deg,
                  "photo": None if cfg.photo is None else str(Path(cfg.photo).name)}
     with tempfile.TemporaryDirectory(prefix="facecast-bench-enrol-") as tmp:
         for name, head in gamers.items():
@@ -331,6 +337,9 @@ def enrol(parser: argparse.ArgumentParser):
     parser.add_argument("--truth-enrolment", action="store_true",
                         help="also track with a model enrolled from the captures' true landmarks "
                              "(\"tracking_truth_enrolment\", \"retarget_truth_enrolment\")")
+    parser.add_argument("--paper-switch", action="store_true",
+                        help="track with the paper's MOO -> SOO switch (one camera past half the rig's "
+                             "angle) instead of both cameras at every yaw")
 
     def run(args) -> int:
         if args.pts is not None and args.photo is None:
@@ -338,7 +347,8 @@ def enrol(parser: argparse.ArgumentParser):
         cfg = EnrolBench(seed=args.seed, k=args.k, hdb_frames=args.hdb_frames, frames=args.frames,
                          yaw_deg=args.yaw, budget_warps=args.budget, avatar=args.avatar, photo=args.photo,
                          pts=args.pts, localiser=args.localiser, cache=args.cache, quiet=args.quiet,
-                         truth_enrolment=args.truth_enrolment)
+                         truth_enrolment=args.truth_enrolment,
+                         two_camera_deg=None if args.paper_switch else EnrolBench.two_camera_deg)
         emit(run_enrol(cfg), args.json)
         return 0
 

@@ -64,3 +64,17 @@ def test_bad_settings_are_refused(bad):
 
     with pytest.raises(UsageError):
         run_enrol(EnrolBench(**bad))
+
+
+def test_the_bench_tracks_on_both_cameras_unless_asked_for_the_papers_switch():
+    import argparse
+
+    from bench.enrol import bench_track_settings, enrol
+
+    assert bench_track_settings(True).two_camera_deg == 90.0
+    assert bench_track_settings(True, None).two_camera_deg is None
+    assert bench_track_settings(False).generic_init == "coarse"
+    parser = argparse.ArgumentParser()
+    enrol(parser)
+    assert parser.parse_args(["--paper-switch"]).paper_switch
+    assert not parser.parse_args([]).paper_switch

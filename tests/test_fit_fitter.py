@@ -122,7 +122,9 @@ def test_tracking_follows_a_small_motion_with_a_small_budget(model, tables, rig)
     res = tracker.track_frame(model, [second.images[0], second.images[2]], stereo, prior,
                               rng=np.random.default_rng(4), tables=tables)
     assert not res.reinitialised
-    assert res.warps <= tracker.TrackSettings().budget_warps + 2
+    track = tracker.TrackSettings()
+    polish = track.refine_iter * (2 * prior.x.size + 1) * len(stereo) + 2  # refine_local's warps at most
+    assert res.warps <= track.budget_warps + 2 + polish
     assert np.all(metrics.gte(res.landmarks, second.landmarks[[0, 2]])[0] < 0.1)
 
 

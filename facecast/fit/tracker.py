@@ -15,6 +15,7 @@ from ..geometry import Camera
 from .fitter import FitResult, FitSettings, fit_frame
 from .objective import KernelTables
 from .start import SearchBox, search_box
+from .switch import YAW_GENE, decide
 
 
 @dataclass(frozen=True)
@@ -39,7 +40,35 @@ class TrackSettings:
     ratio of scale to depth, and a scale left free trades against depth and lands the landmarks of
     the other cameras centimetres off. Off by default: on photo-real gamers (bench enrol, 100 frames
     sweeping yaw ±60°, models enrolled from fitted landmarks) a range of ±4 % put 87 % of lenna's frames
-    within GTE_mean 0.1 against 81 % without, but 82 % of takeo's against 96 %."""
+    within GTE_mean 0.1 against 81 % without, but 82 % of takeo's against 96 %.
+    two_camera_deg: a tracked fit whose prior's yaw is within ±two_camera_deg degrees (rig frame) stays
+    multi-objective on every camera for its whole budget instead of taking the MOO -> SOO switch at
+    θ_th (:mod:`facecast.fit.switch`); such a track is judged lost on the camera(s) the switch would have
+    kept (:func:`track_error`). None (the default): the paper's switch. Generic (re-initialising) fits
+    always take the paper's switch. Why: at 22-60° of yaw the switched fit carries one camera; scale and
+    depth then trade freely against each other and a few frames on, the other camera's landmarks are
+    10-20 px off while the face's true pose scores lower in both cameras (the enrolled model holds the
+    truth: a fit from the true landmarks lands within GTE_mean 0.03), i.e. the single-camera search
+    drifts. bench enrol (200 frames sweeping yaw ±60°, 90 against None) put these fractions of frames
+    within GTE_mean 0.1: takeo 0.955 against 0.525, lenna 0.88 against 0.79, einstein 0.705 against 0.68,
+    breakingbad 0.55 against 0.49, the plain studio gamer 0.975 against 0.97, at the same median time per
+    frame, with more re-initialisations (the near camera of a two-camera compromise scores a little
+    worse than a switched fit's). The default stays the paper's because a caller that judges a result by
+    ``result.error`` instead of :func:`is_lost` would read a turned two-camera fit as lost.
+    refine_iter: iterations of the local polish (:func:`facecast.fit.fitter.refine_local`, damped
+    Gauss-Newton on the search's objective) after each tracked fit's genetic search; 0 (the default): none,
+    the paper's tracker. Off by default for its cost: 24 iterations take about 3.6 times the tracked
+    fit's CPU time, 8 about 1.6 times (seed 0: 0.70, seed 1: 1.62). Why it helps: 400 warps are 10
+    generations of 20, too few to settle the appearance genes. On the
+    synthetic studio gamer (seeds 0 and 1, 40 frames sweeping yaw ±20°, model enrolled from the true
+    landmarks) the objective at the true C and pose was lower than at the tracked fit in every frame (0.51
+    against 0.65), and the tracked C_G drove the ATM to a relative expression error of 1.03 and 2.45
+    against 0.22 and 0.79 from the true landmarks; its appearance modes past the first carried no
+    expression (zeroing them lowered the error). With 24 iterations: 0.64 and 1.53, GTE_mean median
+    0.037 -> 0.010 and 0.029 -> 0.011, no re-initialisation instead of 8 and 7 in 40 frames (seed 2,
+    ±40°: 2.71 -> 2.30, 10 -> 0), at about 3.6 times the tracked fit's CPU time (3000 more warps). What
+    is left is the objective's: polished from the truth itself, a fit moves to a lower objective and a
+    worse expression (0.22 -> 0.37)."""
 
     budget_warps: int = 400
     pop_size: int = 20
@@ -54,11 +83,18 @@ class TrackSettings:
     scale_range: tuple[float, float] | None = None
     check_every: int = 0
     check_tol: float = 0.1
+    two_camera_deg: float | None = None
+    refine_iter: int = 0
 
     def __post_init__(self) -> None:
         if self.check_every < 0 or not self.check_tol > 0:
             raise UsageError(f"check_every must be >= 0 and check_tol > 0, got {self.check_every}, "
                              f"{self.check_tol}")
+        deg = self.two_camera_deg
+        if deg is not None and not (np.isfinite(deg) and deg >= 0):
+            raise UsageError(f"two_camera_deg must be None or an angle >= 0 in degrees, got {deg!r}")
+        if int(self.refine_iter) < 0:
+            raise UsageError(f"refine_iter must be >= 0 (0: no local polish), got {self.refine_iter}")
 
 
 def check_due(settings: TrackSettings, frame: int) -> bool:
@@ -81,6 +117,7 @@ def disagreement(landmarks: np.ndarray, found: Sequence[np.ndarray | None]) -> f
     return best
 
 
+NEVER = 1 << 30  # a switch_after no tracked search reaches
 SCALE_GENE = 5  # the scale's place among the pose genes [θx, θy, θz, tx, ty, s(, tz)]
 
 
@@ -91,6 +128,30 @@ def clamp_gene(box: SearchBox, gene: int, low: float, high: float) -> SearchBox:
     a, b = max(lo[gene], float(low)), min(hi[gene], float(high))
     lo[gene], hi[gene] = (a, b) if a <= b else (float(low), float(high))
     return SearchBox(low=lo, high=hi)
+
+
+def track_error(result: FitResult, cameras: Sequence[Camera]) -> float:
+    """The error a track is judged by: ``result.error``, except for a fit that kept every camera with the
+    face turned past the switch's θ_th (``TrackSettings.two_camera_deg``), which is judged as the switched
+    fit would be, on the camera(s) :func:`switch.decide` picks at the fit's own yaw. The far camera's
+    objective of a turned face stays high at the true pose and would otherwise read as a lost track."""
+    picked = decide(np.array([result.P[YAW_GENE]]), cameras).cameras
+    if not set(picked) < set(result.cameras_used):
+        return result.error
+    return float(np.mean(np.asarray(result.errors)[list(picked)]))
+
+
+def judged_error(result: FitResult, cameras: Sequence[Camera], settings: TrackSettings) -> float:
+    """:func:`track_error` where ``settings.two_camera_deg`` keeps cameras past the switch, else (the
+    paper's switch) ``result.error``."""
+    return result.error if settings.two_camera_deg is None else track_error(result, cameras)
+
+
+def is_lost(result: FitResult, cameras: Sequence[Camera], settings: TrackSettings) -> bool:
+    """Whether a tracked result counts as lost (its :func:`judged_error` above ``settings.lost_error``, or
+    not finite): the next frame then starts from scratch."""
+    err = judged_error(result, cameras, settings)
+    return not np.isfinite(err) or err > settings.lost_error
 
 
 def track_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], prior: FitResult | None, *,
@@ -132,11 +193,14 @@ def track_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], 
     if settings.scale_range is not None:
         box = clamp_gene(box, c_std.size + SCALE_GENE, *settings.scale_range)
     sigma = np.concatenate([settings.seed_c * c_std, settings.seed_pose[:n_pose]])
+    keep = settings.two_camera_deg is not None and \
+        abs(np.degrees(float(prior.P[YAW_GENE]))) <= settings.two_camera_deg
     tracked = FitSettings(mode=mode, budget_warps=settings.budget_warps, pop_size=settings.pop_size,
-                          pixel_step=settings.pixel_step)
+                          pixel_step=settings.pixel_step, switch_after=NEVER if keep else None,
+                          refine=settings.refine_iter > 0, refine_iter=max(int(settings.refine_iter), 1))
     res = fit_frame(model, images, cameras, rng=rng, settings=tracked, box=box, prior=prior, seed_sigma=sigma,
                     tables=tables)
-    if res.error <= settings.lost_error:
+    if judged_error(res, cameras, settings) <= settings.lost_error:
         if not check or locate is None:
             return res
         off = disagreement(res.landmarks, found())
@@ -144,11 +208,12 @@ def track_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], 
             return res
         again = generic_fit("landmarks")
         total = replace(res, warps=res.warps + again.warps, seconds=res.seconds + again.seconds)
-        if not (again.error <= settings.lost_error and disagreement(again.landmarks, found()) < off):
+        better = disagreement(again.landmarks, found()) < off
+        if not (judged_error(again, cameras, settings) <= settings.lost_error and better):
             return total
         return replace(again, warps=total.warps, seconds=total.seconds, reinitialised=True)
     again = generic_fit()
-    if again.error >= res.error:
+    if judged_error(again, cameras, settings) >= judged_error(res, cameras, settings):
         return replace(res, warps=res.warps + again.warps, seconds=res.seconds + again.seconds)
     return replace(again, warps=res.warps + again.warps, seconds=res.seconds + again.seconds,
                    reinitialised=True)
