@@ -16,7 +16,9 @@ the gamer performed; the asked-for expression is read back too, as "asked"). Eac
 has ``expr_rel_mean``; the ATM fits are the paper's least squares and PCR and "ridge" (least squares with
 its ridge weight chosen by leave-one-out cross-validation on the key expressions, in the avatar's vertices).
 Enrolment's follow-along performance (enroll.enrolment.follow_along_prompts, imitated with a generator
-of its own, never the held-out performance's) adds pairs to the ATMs: those variants are named
+of its own, never the held-out performance's) adds pairs to the ATMs, each keyed to the expression the
+gamer showed, read back from its own C_G (enroll.enrolment.shown_weights; ``--asked-labels``: to the
+asked-for expression, as before the read-back existed): those variants are named
 "<fit>+follow" and the enrolment's default is one of them (``default_variant``); the paper's ATM from the
 key expressions alone is measured beside it under ``keys_only`` (its fidelity figures, stages and
 one-sided expressions). ``goal_met``: every avatar within GOAL_EXPR_MEAN, GOAL_EXPR_P95 and every
@@ -57,7 +59,9 @@ class RetargetBench:
     fit_frames: how many of them also go through the person-specific fit; decoder_frames: a second
     performance on which the stage measurement fits its ideal decoders; avatar_variance, gamer_variance:
     the models' kept variance (None: enrolment's defaults); follow_frames: the enrolment's follow-along
-    performance (None: enrolment's default; 0: the key expressions alone); strip: PNG path or None."""
+    performance (None: enrolment's default; 0: the key expressions alone); relabel: the follow-along ATMs
+    learn what the gamer showed (enroll.enrolment.shown_weights), False: what was asked; strip: PNG path
+    or None."""
 
     seed: int = 0
     avatars: tuple[str, ...] = ()
@@ -71,6 +75,7 @@ class RetargetBench:
     gamer_variance: float | None = None
     shape_weight: float | None = None
     follow_frames: int | None = None
+    relabel: bool = True
     cache: Path | None = None
     strip: Path | None = None
     quiet: bool = False
@@ -399,7 +404,8 @@ def run_retarget(cfg: RetargetBench) -> dict:
     out: dict = {"k": cfg.k, "hdb_frames": cfg.hdb_frames, "frames": cfg.frames, "seed": cfg.seed,
                  "fps": PERF_FPS, "window_frames": window, "avatar_variance": settings.avatar_variance,
                  "gamer_variance": settings.variance, "shape_weight": settings.shape_weight,
-                 "follow_frames": settings.follow_frames, "default_variant": "/".join(default),
+                 "follow_frames": settings.follow_frames, "relabel": cfg.relabel,
+                 "default_variant": "/".join(default),
                  "selectors": {}, "avatars": {}}
     hdb = load_or_build_human(cache, cfg.hdb_frames, settings.hdb_seed, variance=settings.hdb_variance)
     out["m_human"] = int(hdb.C.shape[1])
@@ -473,7 +479,8 @@ def run_retarget(cfg: RetargetBench) -> dict:
                 gdb, CG, CG_follow = gamer[(selector, ft)]
                 for method in [m + x for x in sets for m in ATM_FITS]:
                     atm = fit_player_atm(gdb.C_G, am, method.removesuffix(FOLLOW),
-                                         *((CG_follow, follow.prompts) if method.endswith(FOLLOW) else ()))
+                                         *((CG_follow, follow.prompts) if method.endswith(FOLLOW) else ()),
+                                         relabel=cfg.relabel)
                     stats = _stats(_errors(am, atm, CG, V_true))
                     stats["n_components"] = atm.n_components
                     stats["ridge"] = atm.ridge
@@ -598,6 +605,9 @@ def retarget(parser):
     parser.add_argument("--follow-frames", type=int, default=None,
                         help="frames of enrolment's follow-along performance the ATMs also learn from "
                              "(default: enrolment's; 0: the key expressions alone)")
+    parser.add_argument("--asked-labels", action="store_true",
+                        help="the follow-along ATMs learn the asked-for expressions, not those the gamer "
+                             "showed (enrolment before the read-back)")
     parser.add_argument("--cache", type=Path, default=None, help="cache directory")
     parser.add_argument("--strip", type=Path, default=None,
                         help="picture strip PNG (default: next to --json, else retarget_strip.png)")
@@ -610,7 +620,7 @@ def retarget(parser):
                             budget_warps=args.budget, decoder_frames=args.decoder_frames,
                             avatar_variance=args.avatar_variance, gamer_variance=args.gamer_variance,
                             shape_weight=args.shape_weight, follow_frames=args.follow_frames,
-                            cache=args.cache, strip=strip, quiet=args.quiet)
+                            relabel=not args.asked_labels, cache=args.cache, strip=strip, quiet=args.quiet)
         result = run_retarget(cfg)
         result["strip"] = str(strip)
         emit(result, args.json, indent=1)

@@ -59,6 +59,14 @@ FOLLOW_TRANSITION_S = (0.16, 0.32)
 # closer to the truth than the coarse start's in every case, at a fifth of the time, and the retargeting
 # error of a gamer model built from them lower in 4 of the 6; dlib's landmarks were further.
 DEFAULT_LOCALISER = "mediapipe"
+# shown_weights: the prior sd of what a gamer shows around what was asked, the iterations, and the
+# shrinkage of the forward model's residual covariance. On the synthetic gamer (seed 0, cartoon, 28 keys +
+# 200 follow-along frames) the read-back halved the label error (mean |asked - shown| 0.037 -> 0.015 on
+# the asked units) and the ATM's held-out relative expression error fell from 0.40 to 0.28; 0.05-0.3 for
+# the prior and 1-3 iterations were within 0.06 of each other, 3 iterations best.
+SHOWN_PRIOR_SD = 0.1
+SHOWN_ITERATIONS = 3
+SHOWN_SHRINK = 0.1
 
 
 @dataclass(frozen=True)
@@ -273,17 +281,71 @@ def follow_along_CG(model, follow: FollowAlong, fine_tune: str, rng: np.random.G
     return np.stack(rows), np.asarray(kept)
 
 
+def shown_weights(CG: np.ndarray, prompts: np.ndarray, prior_sd: float = SHOWN_PRIOR_SD,
+                  iterations: int = SHOWN_ITERATIONS, shrink: float = SHOWN_SHRINK) -> np.ndarray:
+    """What the gamer really showed at each prompt, read back from their own parameters -> (n, n_aus).
+
+    CG: (n, m) the gamer's parameters of the key expressions and follow-along frames; prompts: (n, n_aus)
+    what each asked for. A gamer imitates every prompt a little differently (weaker, stronger, unevenly),
+    and an ATM fitted to the prompts learns those differences as if they were expression. Here a forward
+    model C_G ≈ c0 + w · G is fitted over all frames (least squares, prompts as w), and each frame's
+    asked-for units are re-estimated from its C_G under that model (generalised least squares, residual
+    covariance shrunk towards its diagonal by ``shrink``) with the prompt as a prior of ``prior_sd``;
+    units not asked for stay 0. Repeated ``iterations`` times, the model refitted on the new weights.
+    Returns the prompts unchanged when there are too few frames for the model (n < 2 (n_aus + 1)).
+    """
+    X = np.asarray(CG, dtype=np.float64)
+    P = np.asarray(prompts, dtype=np.float64)
+    if X.ndim != 2 or P.ndim != 2 or len(X) != len(P):
+        raise DataError(f"need CG (n, m) and prompts (n, n_aus) with one row per frame, got {X.shape} "
+                        f"and {P.shape}")
+    if not (prior_sd > 0 and np.isfinite(prior_sd)) or not 0.0 <= shrink <= 1.0 or int(iterations) < 0:
+        raise UsageError(f"prior_sd must be positive, shrink in [0, 1] and iterations >= 0, got "
+                         f"{prior_sd!r}, {shrink!r}, {iterations!r}")
+    n, m = X.shape
+    if n < 2 * (P.shape[1] + 1):
+        return P.copy()
+    W = P.copy()
+    for _ in range(int(iterations)):
+        Pa = np.concatenate([np.ones((n, 1)), W], axis=1)
+        G, *_ = np.linalg.lstsq(Pa, X, rcond=None)  # (1 + n_aus, m)
+        R = X - Pa @ G
+        S = np.cov(R.T).reshape(m, m)
+        S = (1.0 - shrink) * S + shrink * np.diag(np.diag(S))
+        S += 1e-12 * max(float(np.trace(S)) / m, 1e-300) * np.eye(m)
+        Si = np.linalg.inv(S)
+        c0, Gm = G[0], G[1:]
+        out = np.zeros_like(P)
+        for j in range(n):
+            a = np.flatnonzero(P[j] > 0)
+            if a.size == 0:
+                continue
+            Ga = Gm[a]
+            M = Ga @ Si @ Ga.T + np.eye(a.size) / prior_sd**2
+            b = Ga @ Si @ (X[j] - c0 - P[j] @ Gm)
+            out[j, a] = P[j, a] + np.linalg.solve(M, b)
+        W = np.clip(out, 0.0, None)
+    return W
+
+
 def fit_player_atm(CG_keys: np.ndarray, am: AvatarModel, method: str = "least_squares",
-                   CG_follow: np.ndarray | None = None, prompts: np.ndarray | None = None) -> ATM:
+                   CG_follow: np.ndarray | None = None, prompts: np.ndarray | None = None,
+                   relabel: bool = True) -> ATM:
     """One avatar's ATM from the key expressions (CG_keys (k, m) against am.C_A), and, when given, the
     follow-along pairs (CG_follow (n, m) against prompted_params(am, prompts (n, n_aus))).
 
     Without a follow-along this is the paper's ATM (fit_atm on the keys). With one, every target is taken
     to the vertex map's row space first (row_space: the same meshes), so that the fit spends nothing on
-    directions no vertex follows, and the map is fitted on all k + n pairs at once."""
+    directions no vertex follows, and the map is fitted on all k + n pairs at once. relabel (with a
+    follow-along): the targets are the expressions the gamer showed (shown_weights over the keys' and
+    the follow-along's weights) instead of those asked for; False: the asked-for ones."""
     if CG_follow is None or prompts is None or len(CG_follow) == 0:
         return fit_atm(CG_keys, am.C_A, method, avatar_metric(am))
     CG = np.concatenate([np.asarray(CG_keys, dtype=np.float64), np.asarray(CG_follow, dtype=np.float64)])
+    if relabel:
+        W = shown_weights(CG, np.concatenate([np.asarray(am.weights, dtype=np.float64),
+                                              np.asarray(prompts, dtype=np.float64)]))
+        return fit_atm(CG, prompted_params(am, W), method, avatar_metric(am))
     CA = np.concatenate([row_space(am, am.C_A), prompted_params(am, prompts)])
     return fit_atm(CG, CA, method, avatar_metric(am))
 

@@ -27,6 +27,7 @@ def test_bench_retarget_small(tmp_path, gamer_actor, enrol_cache):
     assert r["err_mean"] > 0.0 and 0.0 < r["err_p95"] < np.inf
     # enrolment's default learns from the follow-along; the paper's keys-only ATM is measured beside it
     assert out["follow_frames"] == 12 and out["default_variant"] == "hull+units/truth/least_squares+follow"
+    assert out["relabel"] is True  # the follow-along ATMs learn what the gamer showed (shown_weights)
     assert r["err_mean"] == r["variants"]["hull+units/truth/least_squares+follow"]["err_mean"]
     assert r["err_mean"] != r["variants"]["hull+units/truth/least_squares"]["err_mean"]
     before = r["keys_only"]

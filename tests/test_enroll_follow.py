@@ -122,3 +122,73 @@ def test_follow_along_tracked_without_ground_truth(small_enrolment, follow):
     assert np.mean(np.abs(CG - truth)) < np.mean(np.abs(truth)) + np.mean(model.c_std)
     with pytest.raises(DataError):
         FollowAlong(prompts=follow.prompts[:2], captures=follow.captures[:3])
+
+
+def test_shown_weights_reads_back_what_was_shown():
+    """A made-up gamer whose parameters are a linear function of what it showed, which differs from what
+    it was asked by an unknown noise on the asked units: the read-back is closer to what was shown than
+    the prompts are, and units never asked stay 0."""
+    from enroll.enrolment import shown_weights
+
+    rng = np.random.default_rng(11)
+    n, n_aus, m = 160, 6, 10
+    P = np.where(rng.random((n, n_aus)) < 0.35, rng.uniform(0.2, 1.0, (n, n_aus)), 0.0)
+    P[:, 5] = 0.0  # one unit never asked for
+    shown = np.clip(P + (P > 0) * rng.normal(0.0, 0.08, P.shape), 0.0, None)
+    G = rng.normal(0.0, 1.0, (n_aus, m))
+    CG = 0.5 + shown @ G + rng.normal(0.0, 0.01, (n, m))
+    W = shown_weights(CG, P)
+    asked = P > 0
+    before = np.mean(np.abs(P - shown)[asked])
+    after = np.mean(np.abs(W - shown)[asked])
+    assert after < 0.5 * before
+    assert np.all(W[~asked] == 0.0) and np.all(W >= 0.0)
+    # no read-back: iterations 0, or too few frames for the forward model
+    np.testing.assert_array_equal(shown_weights(CG, P, iterations=0), P)
+    np.testing.assert_array_equal(shown_weights(CG[:10], P[:10]), P[:10])
+    with pytest.raises(DataError):
+        shown_weights(CG, P[:-1])
+    with pytest.raises(UsageError):
+        shown_weights(CG, P, prior_sd=0.0)
+
+
+def test_shown_weights_on_the_synthetic_gamer(small_enrolment):
+    """The synthetic gamer imitates a follow-along with its own scale and noise: read back from its C_G,
+    the weights are nearer to what it performed (÷ its scale) than the prompts."""
+    from enroll.enrolment import shown_weights
+
+    head, style = small_enrolment.gamer
+    model = small_enrolment.enrolment.database.model
+    prompts = follow_along_prompts(60, 3)
+    fol = capture_synthetic_follow(head, style, prompts, np.random.default_rng([2, 907]))
+    CG, _ = follow_along_CG(model, fol, "truth", np.random.default_rng(0))
+    W = shown_weights(CG, prompts)
+    shown = np.clip(np.stack([c.performed for c in fol.captures]) / style.scale, 0.0, 1.0)
+    asked = prompts > 0
+    assert np.mean(np.abs(W - shown)[asked]) < 0.85 * np.mean(np.abs(prompts - shown)[asked])
+
+
+def test_the_read_back_atm_shows_what_the_gamer_did(small_enrolment):
+    """On follow-along frames it never learnt from, the ATM keyed to what the gamer showed lands nearer to
+    the avatar showing it than the ATM keyed to the prompts; without a follow-along nothing changes."""
+    from enroll.avatar import studio_avatar
+
+    s = small_enrolment
+    head, style = s.gamer
+    am, gdb = s.cartoon, s.enrolment.database
+    prompts = follow_along_prompts(90, 5)
+    fol = capture_synthetic_follow(head, style, prompts, np.random.default_rng([4, 907]))
+    CG, _ = follow_along_CG(gdb.model, fol, "truth", np.random.default_rng(0))
+    train, test = slice(0, 60), slice(60, None)
+    avatar = studio_avatar("cartoon")
+    shown = np.clip(np.stack([c.performed for c in fol.captures[test]]) / style.scale, 0.0, 1.0)
+    want = np.stack([avatar.vertices(w) for w in shown])
+
+    def error(atm):
+        return float(np.mean(np.linalg.norm(am.vertex_map.vertices(atm.apply(CG[test])) - want, axis=-1)))
+
+    read = fit_player_atm(gdb.C_G, am, "least_squares", CG[train], prompts[train])
+    asked = fit_player_atm(gdb.C_G, am, "least_squares", CG[train], prompts[train], relabel=False)
+    assert error(read) < error(asked)
+    keys_only = fit_player_atm(gdb.C_G, am)
+    np.testing.assert_array_equal(fit_player_atm(gdb.C_G, am, relabel=False).A0, keys_only.A0)
