@@ -3,7 +3,9 @@ and a renderer do to what the renderer draws.
 
 Each level runs a few seconds through a router on loopback: a player in a child process (as on
 another machine) publishes Frames at the camera rate through an injection layer on its side
-(``ImpairedPublisher`` over ``DelayedPublisher``), and a renderer here plays them out and draws.
+(``ImpairedPublisher`` over ``DelayedPublisher``), and a renderer here plays them out and draws
+in `facecast renderer`'s loop with its adaptive playout delay (or a fixed delay, or on a fixed
+tick, for comparison).
 Per level it reports the staleness of what was drawn (draw time minus the capture time of the
 newest frame used) at p50/p99, the share of drawn images in each playout state (held,
 interpolated, extrapolated, stale = fading), and how the renderer classified what arrived.
@@ -181,11 +183,23 @@ def _wait(conn, timeout: float, what: str):
     return conn.recv()
 
 
+def _await_done(conn, stop: threading.Event, box: list) -> None:
+    """Wait for the player's ("done", ...) message, put it in ``box`` and set ``stop``."""
+    while not stop.is_set():
+        if conn.poll(0.05):
+            box.append(conn.recv())
+            stop.set()
+
+
 def run_impair(levels: tuple[Impairment, ...], seconds: float, rate: float, render_fps: float,
-               size: tuple[int, int], seed: int, delay: float | str | None = None) -> dict:
-    """Run every level in turn; ``delay``: the playout delay (s), "auto" for the adaptive one,
-    None for the renderer's default."""
+               size: tuple[int, int], seed: int, delay: float | str | None = "auto",
+               tick: bool = False) -> dict:
+    """Run every level in turn; ``delay``: the playout delay (s), "auto" for the adaptive one
+    (as `facecast renderer` by default), None for RendererConfig's default. The renderer runs
+    `facecast renderer`'s loop (drawing as frames arrive or come due, redrawing between frames at
+    most ``render_fps`` times a second); ``tick``: draw on a fixed ``render_fps`` tick instead."""
     from services.renderer.draw import AvatarDrawer
+    from services.renderer.main import RunOptions, run_renderer
     from services.renderer.service import RendererConfig, RendererService
     from services.router import RouterThread
     from services.zenoh_bus import ZenohBus, zenoh_config
@@ -198,14 +212,14 @@ def run_impair(levels: tuple[Impairment, ...], seconds: float, rate: float, rend
     child = ctx.Process(target=_player_main, args=(endpoint, levels, avatar.vertex_map.n_params, rate,
                                                    seconds, seed, child_conn), daemon=True)
     child.start()
-    config = RendererConfig(session=f"{SESSION_PREFIX}0")
+    config = RendererConfig(session=f"{SESSION_PREFIX}0", redraw_interval=1.0 / render_fps)
     if delay == "auto":
-        config = RendererConfig(session=config.session,
-                                playout=replace(config.playout, delay=0.02, adaptive=True))
+        config = replace(config, playout=replace(config.playout, delay=0.02, adaptive=True))
     elif delay is not None:
-        config = RendererConfig(session=config.session, playout=replace(config.playout, delay=delay))
+        config = replace(config, playout=replace(config.playout, delay=delay))
     results = {"rate_hz": rate, "render_fps": render_fps, "seconds_per_level": seconds,
-               "renderer_size": list(size), "playout": asdict(config.playout), "levels": {}}
+               "renderer_size": list(size), "loop": "tick" if tick else "due",
+               "playout": asdict(config.playout), "levels": {}}
     drawer = AvatarDrawer(*size)
     drawer.draw(avatar, np.zeros(avatar.vertex_map.n_params))  # shaders compiled before any level
     period = 1.0 / render_fps
@@ -214,8 +228,16 @@ def run_impair(levels: tuple[Impairment, ...], seconds: float, rate: float, rend
         with ZenohBus.open(zenoh_config(connect=[endpoint], mode="client", connect_timeout=10.0)) as bus:
             for i, level in enumerate(levels):
                 _wait(conn, 30, "come up")
-                cfg = RendererConfig(session=f"{SESSION_PREFIX}{i}", playout=config.playout)
+                cfg = replace(config, session=f"{SESSION_PREFIX}{i}")
                 service = RendererService(bus, cfg, {"cartoon": avatar}, drawer)
+                states, staleness, delays, done = [], [], [], []
+
+                def on_pass(drawn, states=states, staleness=staleness, delays=delays) -> None:
+                    for d in drawn:
+                        states.append(d.state)
+                        staleness.append(d.drawn_at - d.capture_time)
+                        delays.append(d.delay)
+
                 try:
                     deadline = time.monotonic() + 20
                     while PLAYER not in service.players or service.players[PLAYER].profile is None:
@@ -225,30 +247,36 @@ def run_impair(levels: tuple[Impairment, ...], seconds: float, rate: float, rend
                         time.sleep(0.02)
                     conn.send("go")
                     went = time.monotonic()
-                    states, staleness, delays, done = [], [], [], None
-                    next_tick = time.monotonic()
-                    while done is None:
-                        for d in service.step():
-                            states.append(d.state)
-                            staleness.append(d.drawn_at - d.capture_time)
-                            delays.append(d.delay)
-                        if conn.poll():
-                            done = conn.recv()
-                        next_tick += period
-                        pause = next_tick - time.monotonic()
-                        if pause > 0:
-                            time.sleep(pause)
-                        else:
-                            next_tick = time.monotonic()
-                    stats = service.stats()
+                    if tick:
+                        next_tick = time.monotonic()
+                        while not done:
+                            on_pass(service.step())
+                            if conn.poll():
+                                done.append(conn.recv())
+                            next_tick += period
+                            pause = next_tick - time.monotonic()
+                            if pause > 0:
+                                time.sleep(pause)
+                            else:
+                                next_tick = time.monotonic()
+                        stats = service.stats()
+                    else:
+                        stop = threading.Event()
+                        waiter = threading.Thread(target=_await_done, args=(conn, stop, done), daemon=True)
+                        waiter.start()
+                        stats = run_renderer(service, RunOptions(fps=render_fps), stop, on_pass=on_pass)
+                        waiter.join()
                     ran = time.monotonic() - went
                 finally:
                     service.close()
-                figures = summarize(states, staleness, stats["playout"], done[2])
+                figures = summarize(states, staleness, stats["playout"], done[0][2])
                 figures["draw_fps"] = len(states) / ran if ran > 0 else 0.0
                 # the delay the last half of the level played at (the first half adapts)
                 figures["playout_delay_ms"] = (1000.0 * float(np.median(delays[len(delays) // 2:]))
                                                if delays else None)
+                player = stats["players"].get(PLAYER, {})
+                figures["late_share"] = player.get("late_share")
+                figures["stalls"] = player.get("stalls")
                 figures["impairment"] = asdict(level)
                 figures["renderer_rejected"] = stats["rejected"]
                 results["levels"][level.name] = figures
@@ -271,11 +299,15 @@ def impair(parser):
     parser.add_argument("--seconds", type=float, default=4.0, help="seconds of stream per level")
     parser.add_argument("--rate", type=float, default=25.0, help="frames per second sent")
     parser.add_argument("--render-fps", type=float, default=60.0,
-                        help="renderer draw rate (not a multiple of --rate: a locked phase hides "
-                             "or exaggerates extrapolation)")
-    parser.add_argument("--delay", default=None,
-                        help="playout delay in seconds, or auto for the adaptive delay "
-                             "(default: the renderer's)")
+                        help="the renderer's rate of redraws between frames, or with --tick its draw "
+                             "rate (not a multiple of --rate: a locked phase hides or exaggerates "
+                             "extrapolation)")
+    parser.add_argument("--delay", default="auto",
+                        help="playout delay in seconds, or auto for the adaptive delay (default, as "
+                             "`facecast renderer`)")
+    parser.add_argument("--tick", action="store_true",
+                        help="draw on a fixed --render-fps tick instead of the renderer's loop "
+                             "(drawing as frames arrive or come due)")
     parser.add_argument("--size", default="800x600", help="avatar image size WxH")
     parser.add_argument("--levels", default=None,
                         help="comma-separated level names (default: all: "
@@ -287,7 +319,7 @@ def impair(parser):
         if args.seconds <= 0 or args.rate <= 0 or args.render_fps <= 0:
             raise UsageError("--seconds, --rate and --render-fps must be positive")
         delay = args.delay
-        if delay is not None and delay != "auto":
+        if delay != "auto":
             try:
                 delay = float(delay)
             except ValueError:
@@ -300,7 +332,7 @@ def impair(parser):
         if unknown:
             raise UsageError(f"unknown level(s) {unknown}; choose from {list(by_name)}")
         results = run_impair(tuple(by_name[n] for n in names), args.seconds, args.rate,
-                             args.render_fps, size, args.seed, delay)
+                             args.render_fps, size, args.seed, delay, tick=args.tick)
         results["n_appearance"] = N_APPEARANCE
         emit(results, args.json)
         return 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 from pathlib import Path
@@ -69,17 +70,101 @@ def run_render(n_frames: int = 60, n_runs: int = 5, seed: int = 0) -> dict:
     }
 
 
+def head_pixel_error(got: np.ndarray, want: np.ndarray, background) -> float:
+    """Mean absolute difference (levels of 255, averaged over the channels) over the pixels
+    where either picture shows the head (differs from the background)."""
+    a, b = got.astype(np.int16), want.astype(np.int16)
+    bg = np.asarray(background, dtype=np.int16)
+    head = (a != bg).any(axis=2) | (b != bg).any(axis=2)
+    return float(np.abs(a - b).mean(axis=2)[head].mean()) if head.any() else 0.0
+
+
+def run_grid(avatar_names: list[str], n_players: int = 64, tile: tuple[int, int] = (160, 120),
+             n_passes: int = 20, seed: int = 0, methods: tuple[str, ...] = ("quadric", "cluster")) -> dict:
+    """Per avatar and level-of-detail method: the renderer's grid drawer drawing ``n_players``
+    tiles per pass, as CPU ms per player frame (the whole process: the software rasteriser's
+    threads count), the methods' passes interleaved so that they see the same load; and the
+    picture's head-pixel error against a full-detail single render (every triangle, per-pixel
+    lighting, trilinear textures), mean and worst over the players."""
+    from bench.stream import studio_avatar
+    from services.renderer.draw import AvatarDrawer
+    from services.renderer.grid import GridDrawer
+
+    w, h = tile
+    out = {}
+    for name in avatar_names:
+        avatar = studio_avatar(name)
+        n = avatar.vertex_map.n_params
+        rng = np.random.default_rng(seed)
+
+        def items(rng=rng, avatar=avatar, n=n):
+            return [(f"p{i:02d}", avatar, np.clip(rng.normal(0.3, 0.3, n), 0.0, 1.0),
+                     np.array([rng.normal(0, 0.15), rng.normal(0, 0.4), rng.normal(0, 0.1), 0, 0, 1.0]))
+                    for i in range(n_players)]
+
+        passes = [items() for _ in range(n_passes)]
+        drawers = {m: GridDrawer(w, h, lod_method=m) for m in methods}
+        drawers["full"] = GridDrawer(w, h, lod_pixels=0)
+        for d in drawers.values():
+            d.warm(avatar)
+            d.draw_players(passes[0])
+        cpu: dict[str, list[float]] = {m: [] for m in drawers}
+        for k, batch in enumerate(passes):
+            order = list(drawers) if k % 2 == 0 else list(reversed(drawers))
+            for m in order:
+                t0 = time.process_time()
+                drawers[m].draw_players(batch)
+                cpu[m].append(1000.0 * (time.process_time() - t0) / n_players)
+        single = AvatarDrawer(w, h)
+        sample = passes[-1][:16]
+        want = {p: single.draw(a, c, pose) for p, a, c, pose in sample}
+        entry = {}
+        for m, d in drawers.items():
+            got = d.draw_players(sample)
+            errors = [head_pixel_error(got[p], want[p], single.background) for p in want]
+            linear = d._linear_of(avatar)
+            entry[m] = {"faces": int(len(linear.template.faces)) if linear is not None else None,
+                        "cpu_ms_per_player_frame": round(statistics.median(cpu[m]), 4),
+                        "head_pixel_error_mean": round(float(np.mean(errors)), 2),
+                        "head_pixel_error_worst": round(float(np.max(errors)), 2)}
+        base = entry[methods[-1]]["cpu_ms_per_player_frame"]
+        for m in entry:
+            entry[m]["cpu_ratio_to_" + methods[-1]] = round(entry[m]["cpu_ms_per_player_frame"] / base, 3)
+        out[name] = entry
+    return {"tile": f"{w}x{h}", "players_per_pass": n_players, "passes": n_passes, "by_avatar": out,
+            "load_1min": round(os.getloadavg()[0], 2),
+            "note": "CPU = process time per pass / players (GL threads included), median over passes; "
+                    "head-pixel error: levels of 255 against a full-detail single render"}
+
+
 def render(parser: argparse.ArgumentParser):
     parser.add_argument("--json", type=Path, default=None, help="also write the JSON here")
     parser.add_argument("--frames", type=int, default=60, help="renders per run (default 60)")
     parser.add_argument("--runs", type=int, default=5, help="runs; the median is reported (default 5)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--grid", default=None, metavar="AVATARS",
+                        help="also time the renderer's grid of tiles for these avatars, comma "
+                             "separated (e.g. cartoon,ogre,alien): CPU per player frame and picture "
+                             "error per level-of-detail method")
+    parser.add_argument("--grid-only", action="store_true", help="only the grid figures")
+    parser.add_argument("--players", type=int, default=64, help="tiles per grid pass (default 64)")
+    parser.add_argument("--tile", default="160x120", help="grid tile size WxH (default 160x120)")
 
     def run(args) -> int:
         from facecast.errors import UsageError
         if args.frames < 1 or args.runs < 1:
             raise UsageError("--frames and --runs must be at least 1")
-        result = run_render(args.frames, args.runs, args.seed)
+        if args.grid_only and not args.grid:
+            raise UsageError("--grid-only needs --grid AVATARS")
+        result = {} if args.grid_only else run_render(args.frames, args.runs, args.seed)
+        if args.grid:
+            from facecast.cliargs import parse_size
+
+            if args.players < 1:
+                raise UsageError("--players must be at least 1")
+            names = [x.strip() for x in args.grid.split(",") if x.strip()]
+            result["grid"] = run_grid(names, args.players, parse_size(args.tile, "--tile", "160x120"),
+                                      seed=args.seed)
         emit(result, args.json)
         return 0
 

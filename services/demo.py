@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -24,6 +25,7 @@ from facecast.progress import Progress
 
 PLAYER = "gamer"
 SESSION = "demo"
+TILE = (640, 480)  # the avatar's size: the height of the two camera rows beside it
 
 
 def _facecast(*args: str, log: Path) -> subprocess.Popen:
@@ -46,16 +48,28 @@ def _read_jsonl(path: Path) -> list[dict]:
 
 
 def analyzer_arguments(endpoint: str, cache: Path, work: Path, n_frames: int, fps: float, seed: int,
-                       gamer: Path | None = None) -> list[str]:
+                       gamer: Path | None = None, budget: int | None = None) -> list[str]:
     """The `facecast analyzer` arguments of the demo's player: the synthetic gamer, or with
-    ``gamer`` the photo-real studio gamer of that folder (`facecast studio gamer`), performing."""
+    ``gamer`` the photo-real studio gamer of that folder (`facecast studio gamer`), performing;
+    ``budget``: the warps per tracked frame (None: the analyzer's default)."""
     args = ["analyzer", "--connect", endpoint, "--session", SESSION, "--player", PLAYER,
             "--profiles", str(cache / "profiles"), "--synthetic", "--frames", str(n_frames),
             "--fps", str(fps), "--seed", str(seed), "--record", str(work / "analyzer"),
-            "--stats", str(work / "analyzer.json")]
+            "--record-after", "--stats", str(work / "analyzer.json")]
     if gamer is not None:
         args += ["--gamer", str(gamer)]
+    if budget is not None:
+        args += ["--budget", str(budget)]
     return args
+
+
+def renderer_arguments(endpoint: str, cache: Path, work: Path, avatar: str, fps: float) -> list[str]:
+    """The `facecast renderer` arguments of the demo: it logs every image it draws (the demo
+    draws them again for demo.mp4 afterwards) and writes no video while it streams."""
+    return ["renderer", "--connect", endpoint, "--session", SESSION, "--avatars-dir",
+            str(cache / "avatars"), "--avatar", avatar, "--frame-log", str(work / "drawn.jsonl"),
+            "--stats", str(work / "renderer.json"), "--fps", str(fps),
+            "--size", f"{TILE[0]}x{TILE[1]}", "--idle-exit", "3"]
 
 
 def ensure_enrolled(cache: Path, avatars: list[str], quiet: bool) -> None:
@@ -83,12 +97,28 @@ def ensure_enrolled(cache: Path, avatars: list[str], quiet: bool) -> None:
         raise UsageError("enrolment failed (see above); rerun `make demo` once it is fixed")
 
 
-def compose(work: Path, out: Path, fps: float) -> int:
-    """demo.mp4: [raw views | fitted landmarks] above the avatar, one frame per rendered image."""
+def avatar_images(drawn: list[dict], model, size: tuple[int, int]):
+    """The avatar image of each line of the renderer's frame log, drawn again from its logged C_A
+    and pose by the renderer's own drawer at the renderer's tile size: the pixels the renderer drew
+    for the demo's one player (the renderer of the demo encodes no video while it streams; in a
+    page of several players a tile's pixel can differ by a level of 255)."""
+    from services.renderer.grid import GridDrawer
+
+    drawer = GridDrawer(*size)
+    drawer.warm(model)
+    for entry in drawn:
+        yield drawer.draw_players([(PLAYER, model, np.asarray(entry["c_avatar"]),
+                                    np.asarray(entry["pose"]))])[PLAYER]
+
+
+def compose(work: Path, out: Path, fps: float, avatars: Path, avatar_name: str,
+            size: tuple[int, int] = TILE) -> int:
+    """demo.mp4: [raw views | fitted landmarks] beside the avatar, one frame per rendered image."""
+    from enroll.avatar import avatar_dir, load_avatar
+
     drawn = _read_jsonl(work / "drawn.jsonl")
     raw = cv2.VideoCapture(str(work / "analyzer" / "raw.mp4"))
     fitted = cv2.VideoCapture(str(work / "analyzer" / "views.mp4"))
-    avatar = cv2.VideoCapture(str(work / "render" / f"{PLAYER}.mp4"))
     raws, fits = [], []
     while True:
         ok1, a = raw.read()
@@ -97,14 +127,15 @@ def compose(work: Path, out: Path, fps: float) -> int:
             break
         raws.append(a)
         fits.append(b)
+    for cap in (raw, fitted):
+        cap.release()
     if not raws:
         raise UsageError("the analyzer recorded no frames; see demo/work/analyzer.log")
+    model = load_avatar(avatar_dir(avatars, avatar_name))
     writer = None
     n = 0
-    for entry in drawn:
-        ok, av = avatar.read()
-        if not ok:
-            break
+    for entry, rgb in zip(drawn, avatar_images(drawn, model, size), strict=True):
+        av = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
         seq = min(int(entry["seq"]), len(raws) - 1)
         left = np.vstack([raws[seq], fits[seq]])  # (2h, 2w)
         h = left.shape[0]
@@ -121,8 +152,6 @@ def compose(work: Path, out: Path, fps: float) -> int:
                                      (frame.shape[1], frame.shape[0]))
         writer.write(frame)
         n += 1
-    for cap in (raw, fitted, avatar):
-        cap.release()
     if writer is not None:
         writer.release()
     return n
@@ -187,7 +216,7 @@ def quantisation_vs_noise(cache: Path, analyzed: list[dict]) -> dict:
 
     The noise of each parameter is estimated from the fitted sequence itself: the second
     difference of a smooth trajectory is small, so for white fitting noise of standard deviation
-    σ it has standard deviation σ·√6.
+    σ it has standard deviation σ·√6 (over frames the camera took one after another).
     """
     from enroll.profile import load_profile
     from protocol.quantize import worst_case_error
@@ -195,11 +224,45 @@ def quantisation_vs_noise(cache: Path, analyzed: list[dict]) -> dict:
     q = load_profile(cache / "profiles", PLAYER).ranges.appearance
     quant = worst_case_error(q.lo, q.hi, q.bits)
     C = np.array([e["C"] for e in analyzed])
-    if len(C) < 4:
+    # only over three consecutive camera frames: a frame the camera dropped is a longer step
+    index = np.array([e.get("index", e.get("seq", k)) for k, e in enumerate(analyzed)])
+    steady = (np.diff(index[:-1]) == 1) & (np.diff(index[1:]) == 1) if len(C) >= 3 else []
+    if np.count_nonzero(steady) < 2:
         return {}
-    noise = np.std(np.diff(C, n=2, axis=0), axis=0) / np.sqrt(6.0)
+    noise = np.std(np.diff(C, n=2, axis=0)[steady], axis=0) / np.sqrt(6.0)
     return {"quant_error_max": float(quant.max()), "fit_noise_std_median": float(np.median(noise)),
             "quant_over_noise_max": float(np.max(quant / np.maximum(noise, 1e-12)))}
+
+
+def _percentiles(name: str, values_ms: list[float]) -> dict:
+    a = np.asarray(values_ms, dtype=np.float64)
+    return {f"{name}_p50": float(np.percentile(a, 50)) if a.size else None,
+            f"{name}_p99": float(np.percentile(a, 99)) if a.size else None}
+
+
+def latency_figures(drawn: list[dict]) -> dict:
+    """The latency figures of the renderer's frame log (times in s, figures in ms), per frame at
+    its first draw: capture -> drawn (``latency_ms``), capture -> arrival at the renderer (the fit,
+    publishing and the network: ``transit_ms``) and arrival -> drawn (the renderer's share:
+    ``arrival_to_drawn_ms``), that share split at the start of the drawing pass
+    (``arrival_to_pass_ms``: waiting for the loop and the playout delay; ``pass_ms``: drawing); the
+    median playout delay over every draw, and draws per frame."""
+    first: dict[int, dict] = {}
+    for d in drawn:
+        first.setdefault(int(d["seq"]), d)
+    lat = [1000.0 * (d["drawn_at"] - d["capture_time"]) for d in first.values()]
+    arrived = [d for d in first.values() if d.get("arrived_at") is not None]
+    transit = [1000.0 * (d["arrived_at"] - d["capture_time"]) for d in arrived]
+    wait = [1000.0 * (d["drawn_at"] - d["arrived_at"]) for d in arrived]
+    started = [d for d in arrived if d.get("started_at") is not None]
+    wake = [1000.0 * (d["started_at"] - d["arrived_at"]) for d in started]
+    draw = [1000.0 * (d["drawn_at"] - d["started_at"]) for d in started]
+    delays = [1000.0 * d["delay"] for d in drawn if d.get("delay") is not None]
+    return {**_percentiles("latency_ms", lat), **_percentiles("transit_ms", transit),
+            **_percentiles("arrival_to_drawn_ms", wait),
+            **_percentiles("arrival_to_pass_ms", wake), **_percentiles("pass_ms", draw),
+            "playout_delay_ms_median": float(np.median(delays)) if delays else None,
+            "draws_per_frame": len(drawn) / len(first) if first else None}
 
 
 def demo(parser: argparse.ArgumentParser):
@@ -215,11 +278,16 @@ def demo(parser: argparse.ArgumentParser):
                         help="a photo-real studio gamer folder (`facecast studio gamer`) performs "
                              "instead of the built-in synthetic gamer (the enrolment stays the "
                              "built-in gamer's)")
+    parser.add_argument("--budget", type=int, default=None, metavar="WARPS",
+                        help="warps per tracked frame (default: the analyzer's; fewer fit sooner "
+                             "and less accurately)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
     def run(args) -> int:
         if args.seconds <= 0 or args.fps <= 0:
             raise UsageError("--seconds and --fps must be positive")
+        if args.budget is not None and args.budget < 1:
+            raise UsageError("--budget must be at least 1 warp")
         if args.gamer is not None and not args.gamer.is_dir():
             raise UsageError(f"--gamer {args.gamer} is not a folder; make one with "
                              "`facecast studio gamer`")
@@ -229,6 +297,7 @@ def demo(parser: argparse.ArgumentParser):
         cache = args.cache or out / ".cache"
         ensure_enrolled(cache, [args.avatar], args.quiet)
         n_frames = int(round(args.seconds * args.fps))
+        load_start = os.getloadavg()[0]  # the machine's 1-minute load: the latency depends on it
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         print(f"facecast demo: router on {endpoint}; analyzer and renderer start", flush=True)
         router = _facecast("router", "--listen", endpoint, log=work / "router.log")
@@ -237,15 +306,11 @@ def demo(parser: argparse.ArgumentParser):
             time.sleep(0.5)
             if router.poll() is not None:
                 raise UsageError(f"the router did not start; see {work / 'router.log'}")
-            renderer = _facecast(
-                "renderer", "--connect", endpoint, "--session", SESSION, "--avatars-dir",
-                str(cache / "avatars"), "--avatar", args.avatar, "--out", str(work / "render"),
-                "--frame-log", str(work / "drawn.jsonl"), "--stats", str(work / "renderer.json"),
-                "--fps", str(args.fps), "--size", "640x480", "--idle-exit", "3",
-                log=work / "renderer.log")
+            renderer = _facecast(*renderer_arguments(endpoint, cache, work, args.avatar, args.fps),
+                                 log=work / "renderer.log")
             procs.append(renderer)
             analyzer = _facecast(*analyzer_arguments(endpoint, cache, work, n_frames, args.fps,
-                                                     args.seed, args.gamer),
+                                                     args.seed, args.gamer, args.budget),
                                  log=work / "analyzer.log")
             procs.append(analyzer)
             with Progress(n_frames, "streaming", quiet=args.quiet) as bar:
@@ -269,32 +334,29 @@ def demo(parser: argparse.ArgumentParser):
                         p.wait(timeout=15)
                     except subprocess.TimeoutExpired:
                         p.kill()
+        load_end = os.getloadavg()[0]
         analyzed = _read_jsonl(work / "analyzer" / "analyzer.jsonl")
         drawn = _read_jsonl(work / "drawn.jsonl")
         a_stats = json.loads((work / "analyzer.json").read_text())
-        first: dict[int, float] = {}
-        waited: dict[int, float] = {}  # arrival -> drawn: the renderer's share of the latency
-        for d in drawn:
-            first.setdefault(int(d["seq"]), d["drawn_at"] - d["capture_time"])
-            if d.get("arrived_at") is not None:
-                waited.setdefault(int(d["seq"]), d["drawn_at"] - d["arrived_at"])
-        lat = np.array(list(first.values())) * 1000.0
-        wait = np.array(list(waited.values())) * 1000.0
-        delays = [1000.0 * d["delay"] for d in drawn if d.get("delay") is not None]
-        n = compose(work, out / "demo.mp4", args.fps)
+        r_stats = json.loads((work / "renderer.json").read_text())
+        n = compose(work, out / "demo.mp4", args.fps, cache / "avatars", args.avatar)
         summary = {
             "frames": a_stats["frames"], "fps": a_stats["fps"],
+            "camera_dropped": a_stats.get("camera_dropped"),
             "bytes_per_frame": a_stats["bytes_per_frame"],
-            "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
-            "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
-            "arrival_to_drawn_ms_p50": float(np.percentile(wait, 50)) if wait.size else None,
-            "arrival_to_drawn_ms_p99": float(np.percentile(wait, 99)) if wait.size else None,
-            "playout_delay_ms_median": float(np.median(delays)) if delays else None,
+            **latency_figures(drawn),
             "retarget_err_mean": retarget_error(cache, analyzed, args.avatar),
             **retarget_fidelity(cache, analyzed, args.avatar, args.fps),
-            "fit_ms_median": a_stats["fit_ms_median"], "modes": a_stats["modes"],
+            "fit_ms_median": a_stats["fit_ms_median"],
+            **{k: a_stats.get(k) for k in ("fit_ms_p90", "fit_ms_p99", "fit_cpu_ms_p50",
+                                           "fit_cpu_ms_p99", "camera_wait_ms_p50",
+                                           "camera_wait_ms_p99", "send_ms_p50", "send_ms_p99")},
+            **{f"draw_{k}": r_stats.get("passes", {}).get(k) for k in ("ms_p50", "ms_p99", "cpu_ms_p50",
+                                                                      "cpu_ms_p99")},
+            "modes": a_stats["modes"],
             "rendered": len(drawn), "video_frames": n, "avatar": args.avatar,
             **quantisation_vs_noise(cache, analyzed),
+            "load_average": [round(load_start, 2), round(load_end, 2)],
         }
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
         print(json.dumps(summary, indent=2))

@@ -125,3 +125,22 @@ def test_the_localiser_flag():
         analyzer_localiser("nosuch")
     # Refused before a profile is read or the bus is opened.
     assert main(["analyzer", "--player", "p1", "--synthetic", "--localiser", "nosuch"]) != 0
+
+
+def test_the_budget_setting_reaches_the_tracker(small_enrolment, frames):
+    from facecast.cli import main
+    from services.analyzer.service import TrackerSettings
+
+    cameras = frames[0].cameras
+    plain = AnalyzerService(MemoryBus(), "lobby", "gamer1", small_enrolment.profile, cameras,
+                            np.random.default_rng(3))
+    assert plain.track_settings.budget_warps == TrackSettings().budget_warps
+    track = TrackSettings(budget_warps=400, pop_size=10, generic_budget=200, lost_error=10.0)
+    smaller = AnalyzerService(MemoryBus(), "lobby", "gamer1", small_enrolment.profile, cameras,
+                              np.random.default_rng(3), settings=TrackerSettings(budget_warps=40),
+                              track_settings=track)
+    assert smaller.track_settings.budget_warps == 40 and smaller.track_settings.pop_size == 10
+    capture = _captures(frames)[0]
+    prior = smaller.step(capture, None)
+    assert smaller.step(capture, prior).warps <= 40 + track.pop_size
+    assert main(["analyzer", "--player", "p1", "--synthetic", "--budget", "0"]) != 0

@@ -32,7 +32,9 @@ def test_gamer_folder_goes_to_the_analyzer(tmp_path):
     parsed = parser.parse_args(argv[1:])
     assert parsed.gamer == gamer and parsed.synthetic and parsed.frames == 10
     plain = demo.analyzer_arguments("tcp/127.0.0.1:1", tmp_path, tmp_path, 10, 25.0, 3)
-    assert "--gamer" not in plain
+    assert "--gamer" not in plain and "--budget" not in plain
+    budget = demo.analyzer_arguments("tcp/127.0.0.1:1", tmp_path, tmp_path, 10, 25.0, 3, budget=300)
+    assert parser.parse_args(budget[1:]).budget == 300
 
 
 def test_a_missing_gamer_folder_is_refused_before_anything_starts(tmp_path):
@@ -40,3 +42,76 @@ def test_a_missing_gamer_folder_is_refused_before_anything_starts(tmp_path):
     with pytest.raises(UsageError, match="studio gamer"):
         run(args)
     assert not (tmp_path / "out" / "work").exists()
+
+
+def test_the_renderer_takes_the_demos_arguments_and_writes_no_video(tmp_path):
+    from services.renderer.main import renderer
+
+    argv = demo.renderer_arguments("tcp/127.0.0.1:1", tmp_path / "cache", tmp_path / "work", "cartoon", 25.0)
+    parser = argparse.ArgumentParser()
+    renderer(parser)
+    parsed = parser.parse_args(argv[1:])
+    assert parsed.out is None and parsed.frame_log == tmp_path / "work" / "drawn.jsonl"
+    assert parsed.size == "640x480" and parsed.delay == "auto"
+    analyzer = demo.analyzer_arguments("tcp/127.0.0.1:1", tmp_path, tmp_path, 10, 25.0, 3)
+    assert "--record-after" in analyzer
+
+
+def test_latency_figures_take_each_frame_at_its_first_draw():
+    drawn = [
+        {"seq": 0, "capture_time": 10.0, "arrived_at": 10.020, "drawn_at": 10.030, "delay": 0.004},
+        {"seq": 0, "capture_time": 10.0, "arrived_at": 10.020, "drawn_at": 10.070, "delay": 0.004},
+        {"seq": 1, "capture_time": 10.04, "arrived_at": 10.050, "drawn_at": 10.052, "delay": 0.002},
+        {"seq": 2, "capture_time": 10.08, "arrived_at": None, "drawn_at": 10.100, "delay": 0.002},
+    ]
+    f = demo.latency_figures(drawn)
+    assert f["latency_ms_p50"] == pytest.approx(20.0) and f["latency_ms_p99"] == pytest.approx(29.8)
+    assert f["transit_ms_p50"] == pytest.approx(15.0) and f["arrival_to_drawn_ms_p99"] == pytest.approx(9.92)
+    assert f["playout_delay_ms_median"] == pytest.approx(3.0) and f["draws_per_frame"] == pytest.approx(4 / 3)
+    assert demo.latency_figures([])["latency_ms_p99"] is None
+
+
+def test_the_demos_avatar_images_are_the_renderers(tmp_path):
+    """demo.mp4's avatar column is drawn again from the frame log: the same pixels the renderer
+    drew in its loop for the demo's one player."""
+    import time
+
+    import numpy as np
+
+    from bench.stream import bench_profile, studio_avatar
+    from protocol.codec import encode_frame, encode_profile
+    from protocol.keys import frame_key, online_key, profile_key
+    from protocol.messages import Frame
+    from services.memory_bus import InMemoryBus, InMemoryNetwork
+    from services.renderer.grid import GridDrawer
+    from services.renderer.playout import PlayoutConfig
+    from services.renderer.service import RendererConfig, RendererService
+
+    avatar = studio_avatar()
+    net = InMemoryNetwork()
+    senders = {}
+    for i, name in enumerate((demo.PLAYER,)):
+        bus = InMemoryBus(net)
+        profile = bench_profile(name, avatar.vertex_map.n_params, np.random.default_rng(i))
+        bus.serve(profile_key("s", name), encode_profile(profile))
+        bus.declare_token(online_key("s", name))
+        senders[name] = bus, profile.ranges
+    size = (160, 120)
+    service = RendererService(InMemoryBus(net), RendererConfig(session="s", playout=PlayoutConfig(delay=0.0),
+                                                               fetchers=0), {"cartoon": avatar},
+                              GridDrawer(*size))
+    service.step()
+    rng = np.random.default_rng(3)
+    drawn = []
+    for seq in range(3):
+        for name, (bus, ranges) in senders.items():
+            frame = Frame(seq=seq, capture_time=time.time(), appearance=rng.uniform(-2, 2, 24),
+                          pose=np.array([0, 0.3 * seq - 0.3, 0, 0, 0, 1.0]), fit_error=0.1)
+            bus.put(frame_key("s", name), encode_frame(frame, ranges))
+        drawn += [d for d in service.step() if d.player == demo.PLAYER]
+    assert len(drawn) == 3
+    log = [{"c_avatar": d.c_avatar.tolist(), "pose": d.pose.tolist()} for d in drawn]
+    again = list(demo.avatar_images(log, avatar, size))
+    for d, rgb in zip(drawn, again, strict=True):
+        assert rgb.shape == (120, 160, 3) and np.array_equal(rgb, d.rgb)
+    assert not np.array_equal(again[0], again[2])

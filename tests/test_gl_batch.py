@@ -191,3 +191,29 @@ def test_cluster_lod_keeps_original_vertices_and_drops_collapsed_faces():
     v, k = mesh.vertices, mesh.vertices[keep]
     nearest = np.abs(v[:, None, :] - k[None, :, :]).max(axis=2).min(axis=1)
     assert nearest.max() <= 0.01 + 1e-6
+
+
+def test_grid_drawer_quadric_lod_has_fewer_triangles_and_a_smaller_error_than_clustering():
+    from bench.render import head_pixel_error
+    from bench.stream import studio_avatar
+    from services.renderer.draw import AvatarDrawer
+    from services.renderer.grid import GridDrawer
+
+    single = AvatarDrawer(160, 120)
+    for name in ("cartoon", "ogre"):
+        avatar = studio_avatar(name)
+        n = avatar.vertex_map.n_params
+        rng = np.random.default_rng(7)
+        items = [(f"p{i}", avatar, np.clip(rng.normal(0.3, 0.3, n), 0, 1),
+                  np.array([rng.normal(0, 0.15), rng.normal(0, 0.4), 0.0, 0.0, 0.0, 1.0])) for i in range(6)]
+        want = {p: single.draw(a, c, pose) for p, a, c, pose in items}
+        found = {}
+        for method in ("quadric", "cluster"):
+            grid = GridDrawer(160, 120, lod_method=method)
+            got = grid.draw_players(items)
+            error = np.mean([head_pixel_error(got[p], want[p], single.background) for p in want])
+            found[method] = (len(grid._linear_of(avatar).template.faces), error)
+        (q_faces, q_err), (c_faces, c_err) = found["quadric"], found["cluster"]
+        assert q_faces < 0.8 * c_faces and q_err < c_err, (name, found)
+    with pytest.raises(RenderError):
+        GridDrawer(160, 120, lod_method="random")

@@ -209,9 +209,16 @@ def test_adaptive_delay_shrinks_to_the_floor_on_a_clean_link_and_rises_at_once()
     delays = run_arrivals(buffer, jumpy, start=400)
     assert delays[-1] > 0.018 and delays[-1] <= 0.02 + ADAPTIVE.margin + 1e-9
     assert buffer.jitter.jitter == pytest.approx(0.02 / 3, rel=0.3)  # E|D| of two uniforms is J/3
-    # a huge stall never takes the delay past its ceiling
-    run_arrivals(buffer, rng.uniform(0, 2.0, 100), start=800)
-    assert buffer.delay == pytest.approx(ADAPTIVE.delay_ceiling)
+    # stalls (frames later than the ceiling: late whatever the delay) do not pin the delay at the
+    # ceiling: every 25th frame 1-2 s late among frames jittering over 20 ms leaves it at 20 ms
+    stalled = rng.uniform(0, 0.02, 500)
+    stalled[::25] = rng.uniform(1.0, 2.0, 20)
+    delays = run_arrivals(buffer, stalled, start=800)
+    assert buffer.jitter.stalls == 20
+    assert 0.018 < delays[-1] <= 0.02 + ADAPTIVE.margin + 1e-9
+    # a link that stalls all the time still never takes the delay past its ceiling
+    delays = run_arrivals(buffer, rng.uniform(0, 2.0, 300), start=1300)
+    assert delays.max() <= ADAPTIVE.delay_ceiling and delays[-1] > 0.1
 
 
 def test_fixed_delay_stays_fixed_and_next_due_follows_it():
@@ -242,6 +249,7 @@ def test_adaptive_delay_equals_the_quantile_of_the_window_recomputed_each_frame(
     cfg = PlayoutConfig(delay=0.02, adaptive=True, jitter_window=50, warmup=5)
     rng = np.random.default_rng(7)
     transits = 0.003 + rng.exponential(0.008, 400) + np.repeat(rng.normal(0, 0.002, 8), 50)
+    transits[rng.choice(400, 12, replace=False)] += 0.5  # stalls: beyond the ceiling, not counted
     kept = JitterDelay(cfg)
     want, window = cfg.delay, []
     for i, transit in enumerate(transits):
@@ -252,6 +260,7 @@ def test_adaptive_delay_equals_the_quantile_of_the_window_recomputed_each_frame(
         got = kept.observe(transit)
         if len(window) >= cfg.warmup:
             excess = np.asarray(window) - min(window)
+            excess = excess[excess <= cfg.delay_ceiling]
             target = float(np.quantile(excess, 1 - cfg.late_target)) + cfg.margin
             target = min(max(target, cfg.delay_floor), cfg.delay_ceiling)
             want = target if target >= want else want + cfg.shrink * (target - want)
@@ -259,3 +268,4 @@ def test_adaptive_delay_equals_the_quantile_of_the_window_recomputed_each_frame(
     values = sorted(rng.normal(size=11))
     for q in (0.0, 0.37, 0.99, 1.0):
         assert sorted_quantile(values, q) == pytest.approx(float(np.quantile(values, q)))
+        assert sorted_quantile(values, q, 7) == pytest.approx(float(np.quantile(values[:7], q)))

@@ -4,6 +4,7 @@ what they show changes, one pass for all, the newest frames kept when a step com
 import time
 
 import numpy as np
+import pytest
 
 from bench.stream import bench_profile, studio_avatar
 from protocol.codec import encode_frame, encode_profile
@@ -130,3 +131,54 @@ def test_a_bad_frame_in_a_step_is_counted_and_the_others_are_drawn():
     assert service.rejects.total == 1 and drawer.passes == [["alice", "carol"]]
     # what was decoded together is what each player sent
     assert all(np.allclose(d.appearance, 0.0, atol=0.02) for d in drawn)
+
+
+def test_a_redraw_never_comes_just_before_an_expected_frame():
+    from services.renderer.service import redraw_at
+
+    # frames every 100 ms, redraws every 40: between frames, then not within 20 ms of the next
+    assert redraw_at(0.0, 0.04, 0.0, 0.1) == pytest.approx(0.04)
+    assert redraw_at(0.04, 0.04, 0.0, 0.1) == pytest.approx(0.12)  # 0.08: 20 ms before the frame
+    # frames at the redraw rate: a redraw only once the frame is half an interval late
+    assert redraw_at(1.0, 0.04, 1.0, 0.04) == pytest.approx(1.06)
+    assert redraw_at(1.0, 0.04, 0.9, 0.04) == pytest.approx(1.04)  # long overdue: the interval
+    # nothing known about the player's frames yet: the plain interval
+    assert redraw_at(1.0, 0.04, None, None) == pytest.approx(1.04)
+    assert redraw_at(1.0, 0.04, 1.0, None) == pytest.approx(1.04)
+
+
+def test_between_frames_a_player_is_redrawn_on_time_but_not_just_before_its_frame():
+    """Frames every 100 ms, a redraw interval of 40 ms, a 10 ms playout delay, on the service's
+    clock: each frame is drawn in the step after it arrives; between two frames the player is
+    redrawn once (40 ms after the frame), not at 80 ms, just before the next one comes."""
+    now = [0.0]
+    config = RendererConfig(session="s", playout=PlayoutConfig(delay=0.01, max_extrapolation=0.5),
+                            fetchers=0, redraw_interval=0.04)
+    avatar = studio_avatar()
+    net = InMemoryNetwork()
+    bus = InMemoryBus(net)
+    profile = bench_profile("alice", avatar.vertex_map.n_params, np.random.default_rng(0))
+    bus.serve(profile_key("s", "alice"), encode_profile(profile))
+    bus.declare_token(online_key("s", "alice"))
+    drawer = CountingDrawer()
+    service = RendererService(InMemoryBus(net), config, {"cartoon": avatar}, drawer, clock=lambda: now[0])
+    service.step()
+    drawn = []
+    for tick in range(1, 120):  # 1 ms steps of the loop for 1.2 s, a frame every 100 ms
+        now[0] = tick / 100.0 if tick % 10 == 0 else now[0] + 0.01
+        t = round(now[0], 6)
+        if tick % 10 == 0:
+            seq = tick // 10
+            service.playout.push("alice", Frame(seq=seq, capture_time=t - 0.005,
+                                                pose=np.array([0, 0.01 * seq, 0, 0, 0, 1.0]),
+                                                appearance=np.full(24, 0.1 * seq), fit_error=0.1), t)
+            service.players["alice"].arrived(t)
+        drawn += [(t, d.seq) for d in service.step()]
+    seqs = [s for _, s in drawn]
+    for seq in range(1, 12):
+        assert (round(seq / 10.0, 6), seq) in drawn  # drawn at its arrival
+    # after the first frames (before the interval is known) one redraw 40 ms into each gap
+    later = [t for t, s in drawn if s >= 6]
+    gaps = np.round(np.diff(later), 6)
+    assert set(gaps) <= {0.04, 0.06}, drawn
+    assert len(seqs) <= 2 * 11 + 4

@@ -9,6 +9,10 @@ their vertices up in one buffer, each tile's rigid motion (rotation, translation
 place in the framebuffer in a small float texture that the vertex shader reads, which also
 clips each tile to its rectangle. A tile looks the same as ``Renderer.render`` of the moved
 mesh through the tile's camera.
+
+Small tiles need fewer triangles (the software rasteriser's time goes with the triangle count,
+about half a microsecond per drawn triangle at 160x120): ``simplify_lod`` collapses edges by
+their quadric error over the rest shape and every expression, ``cluster_lod`` clusters vertices.
 """
 
 from __future__ import annotations
@@ -28,12 +32,13 @@ from .render import LIGHT_TERMS, Light, Renderer, default_renderer, projection_m
 
 
 def incidence(faces: np.ndarray, n_vertices: int, dtype=np.float64):
-    """(n_vertices, n_faces) sparse matrix of ``dtype`` with a 1 for each corner of each face."""
+    """(n_vertices, n_faces) sparse matrix of ``dtype`` with a 1 for each corner of each face
+    (faces: (f, 3) triangles, or (f, 2) edges and so on)."""
     from scipy.sparse import csr_matrix
 
     f = np.asarray(faces, dtype=np.int64)
     rows = f.reshape(-1)
-    cols = np.repeat(np.arange(len(f)), 3)
+    cols = np.repeat(np.arange(len(f)), f.shape[1])
     return csr_matrix((np.ones(rows.size, dtype=dtype), (rows, cols)), shape=(n_vertices, len(f)))
 
 
@@ -594,3 +599,218 @@ def cluster_lod(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, cell: f
     # the same triangle from several original ones is drawn once
     _, unique = np.unique(np.sort(g, axis=1), axis=0, return_index=True)
     return keep, g[np.sort(unique)].astype(np.int32)
+
+
+def texture_detail(texture: np.ndarray, uv: np.ndarray, level: int = 3) -> np.ndarray:
+    """How much texture detail surrounds each vertex: the gradient magnitude (levels of 255 per
+    texel of mip level ``level``) of the grey texture at that level, blurred over a few texels
+    and sampled at each vertex's uv. texture: (h, w, 3) uint8; uv: (n, 2) -> (n,) float64."""
+    grey = cv2.cvtColor(np.ascontiguousarray(texture, dtype=np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    for _ in range(max(int(level), 0)):
+        if min(grey.shape) < 4:
+            break
+        grey = cv2.resize(grey, (grey.shape[1] // 2, grey.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    mag = cv2.GaussianBlur(np.sqrt(gx * gx + gy * gy), (0, 0), 1.5)
+    h, w = mag.shape
+    uv = np.asarray(uv, dtype=np.float64)
+    cols = np.clip(np.round(uv[:, 0] * (w - 1)), 0, w - 1).astype(np.int64)
+    rows = np.clip(np.round((1.0 - uv[:, 1]) * (h - 1)), 0, h - 1).astype(np.int64)
+    return mag[rows, cols].astype(np.float64)
+
+
+def _plane_quadrics(P: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per shape and face the plane (unit normal, offset) as a 4x4 quadric, and the unit normals.
+    P: (s, n, 3); faces: (f, 3) -> ((s, f, 4, 4), (s, f, 3))."""
+    a = P[:, faces[:, 1]] - P[:, faces[:, 0]]
+    b = P[:, faces[:, 2]] - P[:, faces[:, 0]]
+    nrm = np.cross(a, b)
+    length = np.linalg.norm(nrm, axis=2, keepdims=True)
+    nrm = nrm / np.where(length > 0, length, 1.0)
+    plane = np.concatenate([nrm, -np.einsum("sfd,sfd->sf", nrm, P[:, faces[:, 0]])[..., None]], axis=2)
+    return plane[..., :, None] * plane[..., None, :], nrm
+
+
+def simplify_lod(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, tolerance: float,
+                 shapes: np.ndarray | None = None, detail: np.ndarray | None = None,
+                 detail_weight: float = 0.25, min_faces: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """A coarser level of detail by quadric-error edge collapses (Garland and Heckbert's
+    quadrics, each collapse moving a vertex onto a neighbour, so every kept vertex is an
+    original one and anything linear in the vertices stays linear), scored over the rest shape
+    and every expression: a collapse costs the largest, over the shapes, squared distance (m^2)
+    of the kept vertex from the planes of the faces the removed vertices had, so what an
+    expression moves apart (lips, eyelids) keeps its detail. Collapses go cheapest first until
+    the next one would cost more than ``tolerance``^2 (m).
+
+    Borders (edges of one face, as openings and texture seams are) only collapse along
+    themselves, against planes standing on them; the two vertices of a texture seam (two at one
+    place) collapse only together, along the seam on both of its sides, so it cannot open (three
+    or more at one place are kept); a collapse that would turn a face over, in any shape, or
+    join two sheets (the edge's ends sharing more neighbours than its faces' corners) is not
+    made. detail: (n,) texture detail per vertex (``texture_detail``); a vertex's errors weigh
+    ``1 + detail_weight * detail`` as much, so painted edges keep more triangles (measured on
+    the studio avatars at 160x120: at equal triangle counts no smaller picture error than
+    without, so the renderer leaves it out).
+
+    vertices: (n, 3); faces: (f, 3); uv: (n, 2); shapes: (s, n, 3) or None; tolerance in metres
+    (0 or less: every triangle). Returns (keep (k,) int64 indices of the kept vertices, in
+    increasing order, lod_faces (g, 3) int32 indices into ``keep``), as ``cluster_lod``."""
+    import heapq
+
+    v0 = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    n = len(v0)
+    if np.asarray(uv).shape != (n, 2):
+        raise RenderError(f"uv must be ({n}, 2), got {np.asarray(uv).shape}")
+    if tolerance <= 0 or len(f) == 0:
+        used = np.unique(f)
+        remap = np.full(n, -1, np.int64)
+        remap[used] = np.arange(len(used))
+        return used, remap[f].astype(np.int32)
+    if shapes is not None and (np.ndim(shapes) != 3 or np.shape(shapes)[1:] != (n, 3)):
+        raise RenderError(f"shapes must be (s, {n}, 3), got {np.shape(shapes)}")
+    P = v0[None] if shapes is None else np.concatenate([v0[None], np.asarray(shapes, dtype=np.float64)])
+    s_count = len(P)
+    weight = np.ones(n) if detail is None else 1.0 + detail_weight * np.asarray(detail, dtype=np.float64)
+    fq, fn = _plane_quadrics(P, f)                                   # (s, f, 4, 4), (s, f, 3)
+    Q = np.asarray(incidence(f, n) @ fq.transpose(1, 0, 2, 3).reshape(len(f), -1)).reshape(n, s_count, 4, 4)
+    # borders: edges of one face, each held by a plane through it upright on its face
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e_face = np.tile(np.arange(len(f)), 3)
+    key = np.minimum(e[:, 0], e[:, 1]) * n + np.maximum(e[:, 0], e[:, 1])
+    uniq, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+    single = counts[inv] == 1
+    be, bf = e[single], e_face[single]
+    border_edges = {(int(min(a, b)), int(max(a, b))) for a, b in be}
+    on_border = np.zeros(n, bool)
+    on_border[be.reshape(-1)] = True
+    if len(be):
+        d = P[:, be[:, 1]] - P[:, be[:, 0]]
+        side = np.cross(d, fn[:, bf])
+        length = np.linalg.norm(side, axis=2, keepdims=True)
+        side = side / np.where(length > 0, length, 1.0)
+        plane = np.concatenate([side, -np.einsum("sed,sed->se", side, P[:, be[:, 0]])[..., None]], axis=2)
+        bq = 10.0 * plane[..., :, None] * plane[..., None, :]
+        Q += np.asarray(incidence(be, n) @ bq.transpose(1, 0, 2, 3).reshape(len(be), -1)
+                        ).reshape(n, s_count, 4, 4)
+    Q *= weight[:, None, None, None]
+    _, pos_inv, pos_count = np.unique(np.round(v0, 7), axis=0, return_inverse=True, return_counts=True)
+    group = pos_inv.reshape(-1)
+    locked = pos_count[group] > 1
+    # the two sides of a seam (two vertices at one place) collapse together, along it
+    twin = np.full(n, -1, np.int64)
+    pairs = np.flatnonzero(pos_count == 2)
+    if len(pairs):
+        order = np.argsort(group, kind="stable")
+        members = order[np.isin(group[order], pairs)].reshape(-1, 2)
+        twin[members[:, 0]], twin[members[:, 1]] = members[:, 1], members[:, 0]
+    Ph = np.concatenate([P, np.ones((s_count, n, 1))], axis=2)      # (s, n, 4)
+
+    faces_now = f.tolist()
+    alive = np.ones(len(f), bool)
+    around: list[set[int]] = [set() for _ in range(n)]
+    for i, tri in enumerate(faces_now):
+        for c in tri:
+            around[c].add(i)
+    removed = np.zeros(n, bool)
+    version = [0] * n
+    limit = float(tolerance) ** 2
+
+    def neighbours(u: int) -> set[int]:
+        out = {c for i in around[u] for c in faces_now[i]}
+        out.discard(u)
+        return out
+
+    def cost_of(u: int, targets: list[int]) -> np.ndarray:
+        X = Ph[:, targets]                                               # (s, k, 4)
+        return (np.matmul(X, Q[u]) * X).sum(axis=2).max(axis=0)
+
+    def candidates(u: int) -> list[tuple[float, int]]:
+        if removed[u] or not around[u] or (locked[u] and twin[u] < 0):
+            return []
+        nb = [w for w in neighbours(u)
+              if not on_border[u] or (min(u, w), max(u, w)) in border_edges]
+        if locked[u]:
+            t = int(twin[u])
+            nb = [w for w in nb if twin[w] >= 0 and (min(t, twin[w]), max(t, twin[w])) in border_edges]
+            if not nb:
+                return []
+            cost = cost_of(u, nb) + cost_of(t, [int(twin[w]) for w in nb])
+        elif nb:
+            cost = cost_of(u, nb)
+        else:
+            return []
+        return sorted(zip(cost.tolist(), nb, strict=True))
+
+    def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                         a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                         a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+    def valid(u: int, w: int) -> bool:
+        shared = [i for i in around[u] if w in faces_now[i]]
+        opposite = {c for i in shared for c in faces_now[i]} - {u, w}
+        if neighbours(u) & neighbours(w) != opposite:
+            return False
+        moved = [faces_now[i] for i in around[u] if w not in faces_now[i]]
+        if not moved:
+            return True
+        tri = np.array(moved)
+        new = np.where(tri == u, w, tri)
+        before = cross(P[:, tri[:, 1]] - P[:, tri[:, 0]], P[:, tri[:, 2]] - P[:, tri[:, 0]])
+        after = cross(P[:, new[:, 1]] - P[:, new[:, 0]], P[:, new[:, 2]] - P[:, new[:, 0]])
+        la = np.sqrt(np.einsum("smd,smd->sm", before, before))
+        lb = np.sqrt(np.einsum("smd,smd->sm", after, after))
+        ok = np.einsum("smd,smd->sm", before, after) > 0.2 * la * lb
+        return bool(np.all(ok | (la == 0)) and np.all(lb > 0))
+
+    heap: list[tuple[float, int, int]] = []
+    options: dict[int, list[tuple[float, int]]] = {}
+
+    def push(u: int) -> None:
+        version[u] += 1
+        options[u] = candidates(u)
+        if options[u]:
+            heapq.heappush(heap, (options[u][0][0], u, version[u]))
+
+    for u in range(n):
+        push(u)
+    n_faces = len(f)
+    while heap and n_faces > min_faces:
+        cost, u, ver = heapq.heappop(heap)
+        if ver != version[u] or removed[u]:
+            continue
+        if cost > limit:
+            break
+        w = options[u][0][1]
+        moves = [(u, w)] if not locked[u] else [(u, w), (int(twin[u]), int(twin[w]))]
+        if not all(valid(a, b) for a, b in moves):
+            options[u].pop(0)
+            if options[u]:
+                heapq.heappush(heap, (options[u][0][0], u, ver))
+            continue
+        rings = set()
+        for a, b in moves:
+            rings |= neighbours(a)
+            for i in list(around[a]):
+                tri = faces_now[i]
+                if b in tri:
+                    alive[i] = False
+                    n_faces -= 1
+                    for c in tri:
+                        around[c].discard(i)
+                else:
+                    tri[tri.index(a)] = b
+                    around[b].add(i)
+            around[a] = set()
+            removed[a] = True
+            Q[b] += Q[a]
+        # only the rings of the removed vertices changed: their neighbours, and the quadrics kept
+        for x in rings - {a for a, _ in moves}:
+            push(x)
+    out = np.array(faces_now, dtype=np.int64).reshape(-1, 3)[alive]
+    used = np.unique(out)
+    remap = np.full(n, -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return used, remap[out].astype(np.int32)

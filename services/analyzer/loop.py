@@ -25,14 +25,21 @@ log = logging.getLogger("facecast.analyzer")
 
 @dataclass(frozen=True)
 class LoopStats:
-    """What one run of the loop did. fit_ms: per-frame fit times in milliseconds; reinitialised: frames
-    whose result was fitted again from scratch after the track was lost (the result's ``reinitialised``)."""
+    """What one run of the loop did. fit_ms: per-frame fit times in milliseconds (wall clock);
+    fit_cpu_ms: the CPU time of the process during each fit (what the fit costs whatever else the
+    machine runs); camera_wait_ms: from each capture's time to the start of its fit (how old the
+    frame the loop took was); send_ms: the encoding and publishing of each frame; reinitialised:
+    frames whose result was fitted again from scratch after the track was lost (the result's
+    ``reinitialised``)."""
 
     frames: int
     seconds: float
     fit_ms: tuple[float, ...]
     modes: dict[str, int] = field(default_factory=dict)
     reinitialised: int = 0
+    fit_cpu_ms: tuple[float, ...] = ()
+    camera_wait_ms: tuple[float, ...] = ()
+    send_ms: tuple[float, ...] = ()
 
     @property
     def fps(self) -> float:
@@ -55,6 +62,9 @@ def run_loop(source: Iterable[Capture], step: Callable[[Capture, Any], Any],
     start = time.monotonic()
     last_log = start
     fit_ms: list[float] = []
+    fit_cpu_ms: list[float] = []
+    camera_wait_ms: list[float] = []
+    send_ms: list[float] = []
     modes: Counter[str] = Counter()
     reinitialised = 0
     prior = None
@@ -63,17 +73,23 @@ def run_loop(source: Iterable[Capture], step: Callable[[Capture, Any], Any],
     for capture in source:
         if stop is not None and stop.is_set():
             break
-        t0 = time.perf_counter()
+        taken = getattr(capture, "capture_time", None)
+        if taken is not None:
+            camera_wait_ms.append((time.time() - taken) * 1000.0)
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             result = step(capture, prior)
         except Interrupted:  # a stop signal abandoned this step
             break
         fit_ms.append((time.perf_counter() - t0) * 1000.0)
+        fit_cpu_ms.append((time.process_time() - c0) * 1000.0)
         mode = str(getattr(result, "mode", "moaam"))
         modes[mode] += 1
         reinitialised += int(bool(getattr(result, "reinitialised", False)))
         prior = None if mode == "lost" else result
+        t1 = time.perf_counter()
         send(seq, capture, result)
+        send_ms.append((time.perf_counter() - t1) * 1000.0)
         if on_frame is not None:
             on_frame(seq, capture, result)
         seq += 1
@@ -87,4 +103,5 @@ def run_loop(source: Iterable[Capture], step: Callable[[Capture, Any], Any],
         if max_frames is not None and seq >= max_frames:
             break
     return LoopStats(frames=seq, seconds=time.monotonic() - start, fit_ms=tuple(fit_ms),
-                     modes=dict(modes), reinitialised=reinitialised)
+                     modes=dict(modes), reinitialised=reinitialised, fit_cpu_ms=tuple(fit_cpu_ms),
+                     camera_wait_ms=tuple(camera_wait_ms), send_ms=tuple(send_ms))

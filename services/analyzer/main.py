@@ -30,13 +30,19 @@ HIDDEN_RGB = (255, 150, 40)
 class Recorder:
     """Writes what the analyzer saw and fitted: ``raw.mp4`` (the cameras side by side),
     ``views.mp4`` (the same with the fitted landmarks) and ``analyzer.jsonl`` (one line per
-    frame, with the ground truth when known). Video frame i is the frame of seq i."""
+    frame, with the ground truth when known). Video frame i is the frame of seq i.
 
-    def __init__(self, folder: Path, fps: float):
+    after: encode the videos when the recorder closes instead of frame by frame (the lines of
+    ``analyzer.jsonl`` are still written at once): the frames wait in memory, so that a short
+    run, such as the demo's, spends no time between two fits on video encoding."""
+
+    def __init__(self, folder: Path, fps: float, after: bool = False):
         folder.mkdir(parents=True, exist_ok=True)
         self.folder = folder
         self.fps = fps
+        self.after = after
         self._videos: dict[str, cv2.VideoWriter] = {}
+        self._waiting: list[tuple[tuple[np.ndarray, ...], np.ndarray, np.ndarray]] = []
         self._log = (folder / "analyzer.jsonl").open("w", encoding="utf-8")
 
     def _write(self, name: str, rgb: np.ndarray) -> None:
@@ -48,14 +54,22 @@ class Recorder:
             self._videos[name] = video
         video.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
 
-    def __call__(self, seq: int, capture: Capture, result) -> None:
-        tiles = [draw_landmarks(im, result.landmarks[k], result.visible[k], color=FITTED_RGB,
+    def _write_views(self, images, landmarks, visible) -> None:
+        tiles = [draw_landmarks(im, landmarks[k], visible[k], color=FITTED_RGB,
                                 hidden_color=HIDDEN_RGB, antialias=True)
-                 for k, im in enumerate(capture.images)]
-        self._write("raw", np.hstack(capture.images))
+                 for k, im in enumerate(images)]
+        self._write("raw", np.hstack(images))
         self._write("views", np.hstack(tiles))
-        entry = {"seq": seq, "capture_time": capture.capture_time, "mode": result.mode,
-                 "region": result.region, "cameras_used": list(result.cameras_used),
+
+    def __call__(self, seq: int, capture: Capture, result) -> None:
+        if self.after:
+            self._waiting.append((capture.images, np.asarray(result.landmarks),
+                                  np.asarray(result.visible)))
+        else:
+            self._write_views(capture.images, result.landmarks, result.visible)
+        entry = {"seq": seq, "index": capture.index, "capture_time": capture.capture_time,
+                 "mode": result.mode, "region": result.region,
+                 "cameras_used": list(result.cameras_used),
                  "error": float(result.error), "seconds": float(result.seconds),
                  "warps": int(result.warps), "C": np.asarray(result.C).tolist(),
                  "P": np.asarray(result.P).tolist(),
@@ -66,6 +80,9 @@ class Recorder:
         self._log.flush()
 
     def close(self) -> None:
+        for waiting in self._waiting:
+            self._write_views(*waiting)
+        self._waiting = []
         for video in self._videos.values():
             video.release()
         self._log.close()
@@ -84,15 +101,26 @@ def analyzer(parser):
                      help="the studio's synthetic gamer performing a scripted sequence")
     parser.add_argument("--rig", type=Path, default=None, help="rig file from `facecast calibrate`")
     parser.add_argument("--frames", type=int, default=None,
-                        help="stop after this many frames (without it the synthetic gamer loops its "
-                             "10 s performance until stopped)")
+                        help="stop after this many frames (the synthetic gamer performs a script of "
+                             "that many frames, forwards and backwards as a live camera runs on "
+                             "until then; without it a 10 s performance loops until stopped)")
     parser.add_argument("--fps", type=float, default=25.0, help="synthetic/video frame rate")
     parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic performance")
     parser.add_argument("--gamer", type=Path, default=None,
                         help="with --synthetic: a photo-real gamer folder (facecast studio gamer) performs")
     parser.add_argument("--record", type=Path, default=None,
                         help="write views.mp4 (fitted landmarks) and analyzer.jsonl here")
+    parser.add_argument("--record-after", action="store_true",
+                        help="with --record: encode the videos when the run ends (its frames wait "
+                             "in memory; for short runs) instead of between fits")
+    parser.add_argument("--live-render", action="store_true",
+                        help="with --synthetic: render each camera frame when it is taken instead "
+                             "of the whole performance before streaming (the rendering then takes "
+                             "the fits' CPU, as no real camera does)")
     parser.add_argument("--stats", type=Path, default=None, help="write final stats JSON here")
+    parser.add_argument("--budget", type=int, default=None, metavar="WARPS",
+                        help="warps per tracked frame (default: the tracker's, 400; fewer fit "
+                             "sooner and less accurately)")
     parser.add_argument("--localiser", default=None, metavar="NAME|none",
                         help="re-start a lost track from this real-face localiser's landmarks (auto, dlib, "
                              f"mediapipe, ...) or none: the coarse start (default {DEFAULT_LOCALISER} "
@@ -105,7 +133,7 @@ def analyzer(parser):
         from services.connect import StopSignals, open_session_waiting
         from services.zenoh_bus import ZenohBus, zenoh_config
 
-        from .service import AnalyzerService
+        from .service import AnalyzerService, TrackerSettings
 
         try:
             validate_id(args.player, "player")
@@ -114,10 +142,12 @@ def analyzer(parser):
             raise UsageError(exc.detail) from None
         if args.frames is not None and args.frames < 1:
             raise UsageError("--frames must be at least 1")
+        if args.budget is not None and args.budget < 1:
+            raise UsageError("--budget must be at least 1 warp")
         localiser = analyzer_localiser(args.localiser)
         profile = load_profile(args.profiles or default_profiles_dir(), args.player)
         rng = np.random.default_rng(args.seed)
-        source, cameras = _source(args, rng)
+        source, cameras = _source(args)
         signals = StopSignals()  # a stop abandons a fit in progress: the first can take seconds
         stop = signals.stop
         endpoints = connect_endpoints(args.connect)
@@ -129,18 +159,31 @@ def analyzer(parser):
             source.close()
             print("analyzer stopped before a router answered", flush=True)
             return 0
-        recorder = Recorder(args.record, args.fps) if args.record else None
+        recorder = Recorder(args.record, args.fps, after=args.record_after) if args.record else None
         try:
             with source, contextlib.closing(ZenohBus(session, owns_session=True)) as bus:
                 service = AnalyzerService(bus, args.session, args.player, profile, cameras, rng,
+                                          settings=TrackerSettings(budget_warps=args.budget),
                                           localiser=localiser)
                 print(f"analyzer: player {args.player!r} in session {args.session!r}, "
                       f"{len(cameras)} cameras, {service.model.n_params} appearance parameters, "
                       f"{len(encode_size(service))} bytes per frame", flush=True)
+                prerender = getattr(source, "prerender", None)
+                if prerender is not None and not args.live_render:
+                    n = source.script.n_frames
+                    print(f"analyzer: rendering the synthetic gamer's {n} frames before streaming",
+                          flush=True)
+                    prerender(stop)
                 stats = run_loop(source, signals.wrap(service.step), service.send, stop=stop,
                                  max_frames=args.frames, on_frame=recorder)
                 summary = {"frames": stats.frames, "fps": stats.fps,
-                           "fit_ms_median": stats.fit_ms_median, "modes": stats.modes,
+                           "fit_ms_median": stats.fit_ms_median,
+                           **percentiles("fit_ms", stats.fit_ms),
+                           **percentiles("fit_cpu_ms", stats.fit_cpu_ms),
+                           **percentiles("camera_wait_ms", stats.camera_wait_ms),
+                           **percentiles("send_ms", stats.send_ms),
+                           "camera_dropped": int(getattr(source, "dropped", 0)),
+                           "modes": stats.modes,
                            "reinitialised": stats.reinitialised,
                            "localiser": getattr(localiser, "name", "none"),
                            "bytes_sent": service.bytes_sent,
@@ -157,6 +200,13 @@ def analyzer(parser):
         return 0
 
     return run
+
+
+def percentiles(name: str, values) -> dict[str, float | None]:
+    """{name_p50, name_p90, name_p99} of ``values`` (None where there are none)."""
+    a = np.asarray(values, dtype=np.float64)
+    return {f"{name}_{q}": float(np.percentile(a, int(q[1:]))) if a.size else None
+            for q in ("p50", "p90", "p99")}
 
 
 def analyzer_localiser(name: str | None):
@@ -188,7 +238,7 @@ def encode_size(service) -> bytes:
     return encode_frame(frame, service.ranges)
 
 
-def _source(args, rng):
+def _source(args):
     from facecast.capture.rig import load_rig
 
     if args.synthetic:
@@ -203,11 +253,15 @@ def _source(args, rng):
 
             head = load_head(args.gamer)
         # without --frames the 10 s script loops until the analyzer is stopped, so a deployment
-        # keeps streaming
+        # keeps streaming; with it the script loops too: a live camera drops the frames taken
+        # while the analyzer was busy (the first fit takes seconds) and runs on until the analyzer
+        # has sent the frames it was asked for
         n = args.frames or int(10 * args.fps)
         script = default_script(n, np.random.default_rng([args.seed, 1]), fps=args.fps)
-        return SyntheticGamerSource(head, script, cameras, rng, style=style, realtime=True,
-                                    loop=args.frames is None), cameras
+        # the performance draws from its own generator: the fits' draws do not depend on when
+        # its frames are rendered
+        return SyntheticGamerSource(head, script, cameras, np.random.default_rng([args.seed, 2]),
+                                    style=style, realtime=True, loop=True), cameras
     if args.rig is None:
         raise UsageError("real cameras need their calibration: pass --rig rig.json "
                          "(made by `facecast calibrate`)")

@@ -35,11 +35,17 @@ def frame_mode(result, camera_names: tuple[str, ...], lost: bool) -> str:
 @dataclass(frozen=True)
 class TrackerSettings:
     """lost_error: a mean objective above this publishes the frame as "lost"; depth: search the
-    depth gene tz too (a player is rarely exactly at the rig's nominal distance)."""
+    depth gene tz too (a player is rarely exactly at the rig's nominal distance); budget_warps: the
+    warps of each tracked frame (None: the tracker's default, 400). A smaller budget fits sooner
+    at some cost in accuracy: on the demo's synthetic gamer (4 performances of 250 frames, 3 fit
+    seeds each), 300 warps took about a quarter less CPU time per fit, with a retargeting error
+    about 6 % higher and more frames fitted again from scratch (4 against 1 in 1000); a larger
+    population for the same warps (30 or 40) was worse still."""
 
     lost_error: float = 0.75
     mode: str = "moaam"
     depth: bool = True
+    budget_warps: int | None = None
 
 
 class AnalyzerService:
@@ -68,6 +74,8 @@ class AnalyzerService:
         self.rng = rng
         self.settings = settings
         self.track_settings = track_settings or TrackSettings(lost_error=settings.lost_error)
+        if settings.budget_warps is not None:
+            self.track_settings = replace(self.track_settings, budget_warps=settings.budget_warps)
         self.localiser = localiser
         if localiser is not None:
             self.track_settings = replace(self.track_settings, generic_init="landmarks")
@@ -99,7 +107,9 @@ class AnalyzerService:
                            depth=self.settings.depth, locate=locate, check=check)
 
     def frame(self, seq: int, capture: Capture, result) -> Frame:
-        lost = not np.isfinite(result.error) or result.error > self.settings.lost_error
+        from facecast.fit.tracker import is_lost
+
+        lost = is_lost(result, self.cameras, self.track_settings)
         return Frame(seq=seq % 2**32, capture_time=capture.capture_time,
                      pose=np.asarray(result.P, dtype=np.float64),
                      appearance=np.asarray(result.C, dtype=np.float64),

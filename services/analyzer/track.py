@@ -99,7 +99,7 @@ def track_videos(model, videos: Sequence[Path], cameras: Sequence[Camera], out: 
     videos, are UsageErrors; a video that cannot be opened a DataError.
     """
     from facecast.fit.objective import KernelTables
-    from facecast.fit.tracker import TrackSettings, check_due, track_frame
+    from facecast.fit.tracker import TrackSettings, check_due, is_lost, track_frame
 
     videos = [Path(v) for v in videos]
     if len(videos) != len(cameras):
@@ -142,7 +142,7 @@ def track_videos(model, videos: Sequence[Path], cameras: Sequence[Camera], out: 
                     res = track_frame(model, gray, cameras, prior, rng=rng, settings=settings, mode=mode,
                                       tables=tables, depth=True, locate=find,
                                       check=find is not None and check_due(settings, n))
-                    lost = not np.isfinite(res.error) or res.error > settings.lost_error
+                    lost = is_lost(res, cameras, settings)
                     _write_rows(lw, pw, n, res, frame_mode(res, names, lost))
                     tiles = [draw_landmarks(im, res.landmarks[k], res.visible[k], color=FITTED_RGB,
                                             hidden_color=HIDDEN_RGB, antialias=True)

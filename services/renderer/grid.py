@@ -5,9 +5,10 @@ one draw call per avatar, one read-back of just the tiles drawn).
 An avatar whose ``mesh(C_A)`` is its vertex map's vertices on a fixed triangulation, uv and
 texture (checked once per avatar) has the vertices of all its players of a pass computed in one
 batch (float32) and their normals from the polynomial they are in C_A (facecast.gl.batch.NormalMap),
-on a coarser level of detail for small tiles (vertex clustering at about ``lod_pixels`` pixels of
-the tile, at rest and in every expression, so that an open mouth stays open: small tiles do not
-need every triangle, and the software rasteriser's time goes with the triangle count); any other
+on a coarser level of detail for small tiles (quadric-error edge collapses within a fraction of
+``lod_pixels`` pixels of the tile, at rest and in every expression, so that an open mouth stays
+open: small tiles do not need every triangle, and the software rasteriser's time goes with the
+triangle count); any other
 avatar is drawn from ``mesh(C_A)`` as it is. An avatar
 whose back faces change no pixel of a few turned poses (a closed head) is drawn with them culled:
 the rasteriser's time for 64 studio heads fell by about 40 %.
@@ -20,8 +21,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from facecast.errors import RenderError
 from facecast.geometry import euler_to_matrix, euler_to_matrix_batch
-from facecast.gl.batch import NormalMap, Tile, TileRenderer, batch_normals, cluster_lod, incidence
+from facecast.gl.batch import (
+    NormalMap,
+    Tile,
+    TileRenderer,
+    batch_normals,
+    cluster_lod,
+    incidence,
+    simplify_lod,
+)
 from facecast.mesh import Mesh
 
 from .draw import NEUTRAL_POSE, AvatarDrawer
@@ -77,12 +87,19 @@ class GridDrawer(AvatarDrawer):
     (else bilinear from the nearest mip level, see TileRenderer); vertex_lighting: light per
     vertex (see TileRenderer; None: for tiles up to 240 pixels high, where it differed from
     per-pixel lighting by about one level of 255 on average, a few highlight pixels by more;
-    not for larger ones)."""
+    not for larger ones); lod_method: "quadric" (edge collapses while the surface moves less than
+    0.4 ``lod_pixels`` pixels in any expression, facecast.gl.batch.simplify_lod: at 160x120 a
+    third fewer triangles than clustering, with the eyes kept and a smaller error)
+    or "cluster" (vertex clustering, facecast.gl.batch.cluster_lod)."""
 
     def __init__(self, width: int = 160, height: int = 120, distance: float = 0.8, light=None,
                  background=(38, 42, 52), lod_pixels: float | None = None, trilinear: bool = False,
-                 vertex_lighting: bool | None = None, lod_expressions: bool = True):
+                 vertex_lighting: bool | None = None, lod_expressions: bool = True,
+                 lod_method: str = "quadric"):
         super().__init__(width, height, distance, light, background)
+        if lod_method not in ("quadric", "cluster"):
+            raise RenderError(f"lod_method must be 'quadric' or 'cluster', got {lod_method!r}")
+        self.lod_method = lod_method
         self.lod_pixels = (5.0 if height <= 240 else 0.0) if lod_pixels is None else lod_pixels
         self.lod_expressions = lod_expressions
         self.trilinear = trilinear
@@ -160,8 +177,11 @@ class GridDrawer(AvatarDrawer):
                     # each parameter at one (a blendshape fully on): what moves keeps its detail
                     shapes = (np.stack([vm.vertices(e) for e in np.eye(n)])
                               if self.lod_expressions else None)
-                    keep, faces = cluster_lod(a.vertices, a.faces, a.uv, cell, uv_cell=0.1,
-                                              shapes=shapes)
+                    if self.lod_method == "quadric":
+                        keep, faces = simplify_lod(a.vertices, a.faces, a.uv, 0.4 * cell, shapes=shapes)
+                    else:
+                        keep, faces = cluster_lod(a.vertices, a.faces, a.uv, cell, uv_cell=0.1,
+                                                  shapes=shapes)
                     lod = Mesh(vertices=a.vertices[keep], faces=faces, uv=a.uv[keep], texture=a.texture)
                     D = vm.D.reshape(-1, 3, n)[keep].reshape(-1, n).T
                     found = _Linear(keep, lod, incidence(faces, len(keep), np.float32),

@@ -11,8 +11,9 @@ the clock offset plus the fastest one-way delay.
 With ``adaptive`` set, each player's delay follows its own network: the transit time of every
 frame beyond the fastest one (its excess) is the jitter a delay must cover, so the delay is the
 ``1 - late_target`` quantile of the recent excesses (a frame whose excess is above the delay
-arrives after its time was played), kept within a floor and a ceiling. It grows at once and
-shrinks gently. The RFC 3550 inter-arrival jitter estimate is reported next to it.
+arrives after its time was played), kept within a floor and a ceiling; frames later than the
+ceiling (stalls) are late whatever the delay and do not count. It grows at once and shrinks
+gently. The RFC 3550 inter-arrival jitter estimate is reported next to it.
 """
 
 from __future__ import annotations
@@ -41,7 +42,9 @@ class PlayoutConfig:
     capacity: frames kept per player; offset_window: frames over which the clock offset is taken.
     adaptive: choose each player's delay from its jitter (``delay`` is then the starting value);
     delay_floor, delay_ceiling: the bounds (s) of an adaptive delay; late_target: the share of
-    frames allowed to arrive after their time; margin: added to the quantile (s); shrink: the
+    frames allowed to arrive after their time, of those a delay within the bounds could cover (a
+    frame later than the ceiling is late whatever the delay); margin: added to the quantile (s);
+    shrink: the
     share of the way a falling delay moves towards its target per frame; warmup: frames seen
     before the delay adapts; jitter_window: frames over which the quantile is taken."""
 
@@ -73,13 +76,14 @@ class PlayoutConfig:
                              "1 <= warmup <= jitter_window")
 
 
-def sorted_quantile(values: Sequence[float], q: float) -> float:
-    """The ``q`` quantile of ascending ``values`` (n >= 1), interpolated linearly between order
-    statistics as ``np.quantile`` does by default."""
-    pos = q * (len(values) - 1)
+def sorted_quantile(values: Sequence[float], q: float, n: int | None = None) -> float:
+    """The ``q`` quantile of the first ``n`` (default all, n >= 1) of ascending ``values``,
+    interpolated linearly between order statistics as ``np.quantile`` does by default."""
+    n = len(values) if n is None else n
+    pos = q * (n - 1)
     i = int(pos)
-    if i + 1 >= len(values):
-        return float(values[-1])
+    if i + 1 >= n:
+        return float(values[n - 1])
     return float(values[i] + (pos - i) * (values[i + 1] - values[i]))
 
 
@@ -88,7 +92,11 @@ class JitterDelay:
 
     ``delay`` is the ``1 - late_target`` quantile of the excess transit (transit minus the
     smallest in the last ``jitter_window``) plus ``margin``, within [delay_floor, delay_ceiling];
-    it rises to a higher target at once and falls by ``shrink`` of the gap per frame. ``jitter`` is RFC 3550's
+    it rises to a higher target at once and falls by ``shrink`` of the gap per frame. The
+    quantile is taken over the frames that some delay within the bounds would have covered: a
+    frame whose excess is above the ceiling (a stall: a sender busy for a moment, a frame held
+    back on the way) is late whatever the delay, so it does not pin the delay at the ceiling
+    while the rest of the stream needs less; ``stalls`` counts them. ``jitter`` is RFC 3550's
     running estimate J += (|D| - J) / 16 over consecutive transits. Pure logic: times passed in."""
 
     def __init__(self, config: PlayoutConfig) -> None:
@@ -97,6 +105,7 @@ class JitterDelay:
         self._sorted: list[float] = []   # the same transits in order: quantiles without a sort
         self._last: float | None = None
         self.jitter = 0.0
+        self.stalls = 0
         self.delay = float(np.clip(config.delay, config.delay_floor, config.delay_ceiling)
                            if config.adaptive else config.delay)
 
@@ -115,9 +124,15 @@ class JitterDelay:
         self._transits.append(transit)
         bisect.insort(self._sorted, transit)
         cfg = self.config
-        if not cfg.adaptive or len(self._transits) < cfg.warmup:
+        if not cfg.adaptive:
             return self.delay
-        target = sorted_quantile(self._sorted, 1.0 - cfg.late_target) - self._sorted[0] + cfg.margin
+        fastest = self._sorted[0]
+        if transit - fastest > cfg.delay_ceiling:
+            self.stalls += 1
+        if len(self._transits) < cfg.warmup:
+            return self.delay
+        coverable = bisect.bisect_right(self._sorted, fastest + cfg.delay_ceiling)
+        target = sorted_quantile(self._sorted, 1.0 - cfg.late_target, coverable) - fastest + cfg.margin
         target = min(max(target, cfg.delay_floor), cfg.delay_ceiling)
         self.delay = target if target >= self.delay else self.delay + cfg.shrink * (target - self.delay)
         return self.delay
@@ -339,10 +354,11 @@ class Playout:
         return buffer.delay if buffer is not None else self.config.delay
 
     def delays(self) -> dict[str, dict[str, float]]:
-        """player -> {"delay_ms", "jitter_ms", "late_share"}: its playout delay now, the RFC 3550
-        jitter estimate and the share of its frames that arrived after their time."""
+        """player -> {"delay_ms", "jitter_ms", "late_share", "stalls"}: its playout delay now, the
+        RFC 3550 jitter estimate, the share of its frames that arrived after their time and the
+        frames later than the delay's ceiling."""
         return {p: {"delay_ms": 1000.0 * b.delay, "jitter_ms": 1000.0 * b.jitter.jitter,
-                    "late_share": b.late / b.timed if b.timed else 0.0}
+                    "late_share": b.late / b.timed if b.timed else 0.0, "stalls": b.jitter.stalls}
                 for p, b in sorted(self._players.items())}
 
     def despawn(self, player: str) -> bool:

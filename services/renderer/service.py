@@ -4,9 +4,10 @@ their frames, retarget ``C_A = A0 · C_G`` and draw the avatars; despawn when a 
 Nothing here runs inside a zenoh callback: samples wait in the bus's inboxes and ``step`` drains
 them from the render loop. Profiles are fetched by worker threads, so a player joining never
 holds up the others' drawing. ``step`` draws a player only when what it shows changed: a new
-frame became due (its capture time plus the playout delay), or, while it extrapolates, fades or
-interpolates between frames, at most every ``redraw_interval``; all players of a step are drawn
-in one pass when the drawer can (GridDrawer). What arrives while a step runs waits for the next
+frame arrived or became due (its capture time plus the playout delay), or, while it extrapolates,
+fades or interpolates between frames, at most every ``redraw_interval`` and not just before its
+next frame is expected (``redraw_at``); all players of a step are drawn in one pass when the
+drawer can (GridDrawer). What arrives while a step runs waits for the next
 one, which draws only the newest state: a renderer that falls behind skips, it does not queue.
 Bad messages are counted and logged, never raised.
 """
@@ -74,12 +75,27 @@ class _Player:
     last_seq: int = -1
     latencies: deque = field(default_factory=lambda: deque(maxlen=512))
     arrivals: dict = field(default_factory=dict)  # seq -> receiver time, the last few frames
+    last_arrival: float | None = None    # receiver time of the newest frame accepted
+    gaps: deque = field(default_factory=lambda: deque(maxlen=16))  # between accepted frames (s)
+
+    def arrived(self, received: float) -> None:
+        """A new frame of this player was accepted at receiver time ``received``."""
+        if self.last_arrival is not None and received > self.last_arrival:
+            self.gaps.append(received - self.last_arrival)
+        self.last_arrival = received if self.last_arrival is None else max(received, self.last_arrival)
+
+    def frame_interval(self) -> float | None:
+        """The player's usual time between frames (the median of the last gaps), None before
+        a few frames came."""
+        return float(np.median(self.gaps)) if len(self.gaps) >= 4 else None
 
 
 @dataclass(frozen=True, eq=False)
 class Drawn:
     """One avatar image made by ``step``. rgb: (h, w, 3) uint8; c_avatar: C_A (n,);
-    appearance: C_G (m,) as played out; seq: newest frame used; capture_time of that frame."""
+    appearance: C_G (m,) as played out; seq: newest frame used; capture_time of that frame;
+    arrived_at: when that frame arrived; started_at, drawn_at: when the drawing pass began and
+    ended (the service's clock)."""
 
     player: str
     avatar: str
@@ -93,6 +109,26 @@ class Drawn:
     drawn_at: float
     delay: float = 0.0
     arrived_at: float | None = None
+    started_at: float | None = None
+
+
+MOVING = frozenset({"interpolated", "extrapolated"})  # states whose picture moves between frames
+
+
+def redraw_at(last_draw: float, interval: float, last_arrival: float | None,
+              frame_interval: float | None) -> float:
+    """When a player still showing the same frame is drawn again: ``interval`` after its last
+    draw, unless its next frame is expected (``frame_interval`` after the ``last_arrival``)
+    within half an interval of that. Then the frame itself is drawn when it comes (at once), and
+    a redraw only half an interval after it was expected, if it is late: a redraw just before a
+    frame arrives would make the frame wait for it. Pure logic: the times are passed in."""
+    at = last_draw + interval
+    if last_arrival is None or frame_interval is None:
+        return at
+    expected = last_arrival + frame_interval
+    if at >= expected - interval / 2:
+        return max(at, expected + interval / 2)
+    return at
 
 
 class RendererService:
@@ -115,6 +151,7 @@ class RendererService:
         self._frames = bus.subscribe(pattern(config.session, "frame", config.player), capacity=4096,
                                      max_payload=FRAME_MAX_BYTES)
         self._presence = bus.watch(pattern(config.session, "online", config.player))
+        self._pass_times: deque[tuple[float, float]] = deque(maxlen=4096)  # (wall, CPU) ms per pass
         self._asks: queue.Queue[str | None] = queue.Queue()
         self._answers: queue.Queue[tuple[str, bytes | None]] = queue.Queue()
         self._fetchers = [threading.Thread(target=self._fetch_loop, name=f"profile fetch {i}",
@@ -258,7 +295,8 @@ class RendererService:
             if isinstance(frame, ProtocolError):
                 self.rejects.reject(frame, msg.key)
                 continue
-            self.playout.push(name, frame, msg.received)
+            if self.playout.push(name, frame, msg.received) == "accepted":
+                p.arrived(msg.received)
             p.arrivals[frame.seq] = msg.received
             if len(p.arrivals) > 128:
                 del p.arrivals[next(iter(p.arrivals))]
@@ -277,13 +315,19 @@ class RendererService:
         kept.reverse()
         return kept
 
+    def _redraw_at(self, p: _Player) -> float:
+        return redraw_at(p.last_draw, self.config.redraw_interval, p.last_arrival, p.frame_interval())
+
     def _changed(self, p: _Player, shown, now: float) -> bool:
-        """Whether ``shown`` must be drawn: a new frame or state at once, other changes (motion
-        between frames, extrapolation, the fade) at most every redraw_interval."""
+        """Whether ``shown`` must be drawn: a new frame, or a start or end of the fade, at once;
+        other changes (motion between frames, extrapolation, the fade) when a redraw is due
+        (``redraw_at``)."""
         last = p.shown
-        if last is None or last[0] != shown.seq or last[1] != shown.state:
+        if last is None or last[0] != shown.seq:
             return True
-        if now - p.last_draw < self.config.redraw_interval:
+        if last[1] != shown.state and MOVING.isdisjoint((last[1], shown.state)):
+            return True
+        if now < self._redraw_at(p):
             return False
         return not (np.array_equal(last[2], shown.pose) and np.array_equal(last[3], shown.appearance))
 
@@ -309,6 +353,8 @@ class RendererService:
         if not todo:
             return []
         draw_players = getattr(self.drawer, "draw_players", None)
+        started_at = self.clock()
+        t0, c0 = time.perf_counter(), time.process_time()
         if draw_players is not None:
             images = draw_players([(name, self.avatars[p.avatar], c, shown.pose)
                                    for name, p, shown, c in todo])
@@ -316,6 +362,7 @@ class RendererService:
             images = {name: self.drawer.draw(self.avatars[p.avatar], c, shown.pose)
                       for name, p, shown, c in todo}
         drawn_at = self.clock()
+        self._pass_times.append(((time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3))
         out = []
         for name, p, shown, c_avatar in todo:
             capture_time = shown.render_time - shown.age
@@ -334,7 +381,8 @@ class RendererService:
             out.append(Drawn(player=name, avatar=p.avatar, rgb=images[name], c_avatar=c_avatar,
                              appearance=shown.appearance, pose=shown.pose, state=shown.state,
                              seq=shown.seq, capture_time=capture_time, drawn_at=drawn_at,
-                             delay=self.playout.delay_of(name), arrived_at=p.arrivals.get(shown.seq)))
+                             delay=self.playout.delay_of(name), arrived_at=p.arrivals.get(shown.seq),
+                             started_at=started_at))
         return out
 
     def next_wake(self) -> float:
@@ -348,7 +396,7 @@ class RendererService:
             if p.shown is not None and p.shown[1] != "held" and not (
                     p.shown[1] == "stale" and not np.any(p.shown[3])):
                 # a redraw that was due but found nothing changed is looked at again later
-                redraw = p.last_draw + interval
+                redraw = self._redraw_at(p)
                 wake = min(wake, redraw if redraw > now else now + interval)
         return wake
 
@@ -370,7 +418,10 @@ class RendererService:
                           "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
                           "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
                           **delays.get(n, {})}
-        return {"counts": dict(self.counts), "playout": self.playout.counts(),
+        times = np.array(self._pass_times).reshape(-1, 2)
+        passes = {f"{what}_{q}": float(np.percentile(times[:, k], int(q[1:]))) if len(times) else None
+                  for k, what in enumerate(("ms", "cpu_ms")) for q in ("p50", "p99")}
+        return {"counts": dict(self.counts), "playout": self.playout.counts(), "passes": passes,
                 "inbox": {"dropped": inbox.dropped, "oversize": inbox.oversize},
                 "rejected": self.rejects.counts, "players": players}
 
@@ -394,6 +445,7 @@ class FrameLog:
         self._f.write(json.dumps({
             "player": d.player, "avatar": d.avatar, "seq": d.seq, "state": d.state,
             "capture_time": d.capture_time, "drawn_at": d.drawn_at, "arrived_at": d.arrived_at,
+            "started_at": d.started_at,
             "delay": d.delay,
             "c_avatar": d.c_avatar.tolist(), "appearance": d.appearance.tolist(),
             "pose": d.pose.tolist()}) + "\n")

@@ -198,3 +198,18 @@ def test_impaired_stream_is_survived_counted_and_faded(router_endpoint, player):
         assert all(x >= y for x, y in zip(norms, norms[1:], strict=False))  # fading, never back
         assert norms[-1] == 0.0 and norms[0] > 0.0
         assert not np.any(images[-1].c_avatar)  # neutral: C_A = A0 · 0
+
+
+def test_the_benchmark_runs_the_renderers_loop_with_its_adaptive_delay():
+    """`bench impair`'s levels over a real router and a player process: the renderer's own loop
+    (drawing as frames arrive or come due) with the adaptive delay, every frame sent accounted for."""
+    from bench.impair import run_impair
+
+    results = run_impair((Impairment("clean"), Impairment("loss", loss=0.2)), seconds=1.0, rate=RATE,
+                         render_fps=60.0, size=(96, 72), seed=4)
+    assert results["loop"] == "due" and results["playout"]["adaptive"]
+    for level in results["levels"].values():
+        assert level["drawn"] >= 1 and level["playout_delay_ms"] is not None
+        sent = level["sender"]
+        assert sum(level["received"].values()) <= sent["sent"]
+    assert results["levels"]["loss"]["sender"]["lost"] > 0

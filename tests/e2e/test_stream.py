@@ -113,3 +113,13 @@ def test_synthetic_gamer_streams_to_a_renderer(tmp_path, router_endpoint, small_
     assert (out / "gamer1.mp4").stat().st_size > 1000
     summary = json.loads((tmp_path / "analyzer.json").read_text())
     assert summary["frames"] == 16 and summary["bytes_per_frame"] <= 64
+    # the camera ran on while the analyzer was busy (its first fit takes seconds): the analyzer
+    # took the newest frame each time, stamped when the camera took it, and counted the rest
+    entries = _read_jsonl(tmp_path / "rec" / "analyzer.jsonl")
+    index = np.array([e["index"] for e in entries])
+    stamps = np.array([e["capture_time"] for e in entries])
+    assert np.all(np.diff(index) >= 1)
+    np.testing.assert_allclose(stamps - stamps[0], (index - index[0]) / 10.0, atol=1e-6)
+    assert summary["camera_dropped"] == index[-1] + 1 - len(index)
+    # what was drawn carries those stamps (to the wire's precision)
+    assert all(np.min(np.abs(stamps - d["capture_time"])) < 1e-3 for d in drawn)
