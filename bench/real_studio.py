@@ -143,6 +143,11 @@ def sweep_run(seed: int, rig_angle: float, o: StudioSweepOptions, rng: np.random
         rows.update({"moaam_landmarks": [], "multiview_start": []})
     start_cams: list[int] = []
     failures: list[dict] = []
+    fit = FitSettings(mode="moaam", budget_warps=o.budget, depth=True, init="landmarks")
+    if o.landmark_weight is not None:
+        fit = replace(fit, landmark_weight=float(o.landmark_weight))
+    if o.position_weight is not None:
+        fit = replace(fit, position_weight=float(o.position_weight))
     theta = float(np.degrees(threshold_angle([frames[0]["left"].camera, frames[0]["right"].camera])))
     for i, views in enumerate(frames):
         left, centre, right = views["left"], views["centre"], views["right"]
@@ -161,11 +166,6 @@ def sweep_run(seed: int, rig_angle: float, o: StudioSweepOptions, rng: np.random
         t = time.perf_counter()
         found = [_points(localisers[starter], v.image)[0] for v in (left, right)]
         locate_ms = (time.perf_counter() - t) * 1e3
-        fit = FitSettings(mode="moaam", budget_warps=o.budget, depth=True, init="landmarks")
-        if o.landmark_weight is not None:
-            fit = replace(fit, landmark_weight=float(o.landmark_weight))
-        if o.position_weight is not None:
-            fit = replace(fit, position_weight=float(o.position_weight))
         res = fit_frame(model, imgs, pair, rng=rng, tables=tables, landmarks=found, settings=fit)
         pred = project_result(tables, res, centre.camera)
         rows["moaam_landmarks"].append((*_scores(pred, truth, norm), res.seconds * 1e3 + locate_ms, res.warps,

@@ -22,6 +22,7 @@ import numpy as np
 from facecast.errors import FacecastError, UsageError
 from facecast.net import free_port
 from facecast.progress import Progress
+from services.stats import percentiles
 
 PLAYER = "gamer"
 SESSION = "demo"
@@ -235,9 +236,7 @@ def quantisation_vs_noise(cache: Path, analyzed: list[dict]) -> dict:
 
 
 def _percentiles(name: str, values_ms: list[float]) -> dict:
-    a = np.asarray(values_ms, dtype=np.float64)
-    return {f"{name}_p50": float(np.percentile(a, 50)) if a.size else None,
-            f"{name}_p99": float(np.percentile(a, 99)) if a.size else None}
+    return percentiles(name, values_ms, (50, 99))
 
 
 def latency_figures(drawn: list[dict]) -> dict:

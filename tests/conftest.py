@@ -182,3 +182,53 @@ def player():
     yield start
     for p in reversed(started):
         p.close()
+
+
+# The small studio-trained AAM, its kernel tables and the 25-degree three-camera rig the fit and
+# localiser tests share (one of each per test module, as when each module built its own).
+@pytest.fixture(scope="module")
+def model():
+    from facecast.aam.model import build_from_samples
+    from facecast.testing.synthetic_faces import synthetic_samples
+
+    return build_from_samples(synthetic_samples(np.random.default_rng(0), 30, 128), frame=64)
+
+
+@pytest.fixture(scope="module")
+def tables(model):
+    from facecast.fit.objective import KernelTables
+
+    return KernelTables.from_model(model)
+
+
+@pytest.fixture(scope="module")
+def rig():
+    """left, centre, right; left + right are the stereo pair."""
+    from facecast.studio.rig import make_rig
+
+    return make_rig(3, angle_deg=25.0)
+
+
+@dataclass(frozen=True)
+class GamerFrame:
+    """One neutral frame of the small enrolment's gamer through its own rig: the gamer model and its
+    kernel tables, the capture, its grey images and its cameras."""
+
+    model: object
+    tables: object
+    capture: object
+    images: list
+    cameras: list
+
+
+@pytest.fixture
+def gamer_frame(small_enrolment) -> GamerFrame:
+    from enroll.gamer import gray, synthetic_capture
+    from facecast.fit.objective import KernelTables
+
+    model = small_enrolment.profile.gamer_model
+    head, style = small_enrolment.gamer
+    cap = synthetic_capture(head, np.zeros(len(style.scale)), small_enrolment.enrolment.captures[0].cameras,
+                            np.random.default_rng(3))
+    return GamerFrame(model, KernelTables.from_model(model), cap, [gray(i) for i in cap.images],
+                      list(cap.cameras))

@@ -12,11 +12,10 @@ TINY = dict(identities=1, frames=3, learning_identities=2, expressions=1, budget
 
 @pytest.mark.long
 def test_the_sweep_logs_every_frame_moaam_got_wrong(tmp_path):
-    pytest.importorskip("mediapipe")
     o = StudioSweepOptions(work=str(tmp_path), seeds=(0,), rig_angles=(25.0,), **TINY)
     run = sweep_run(0, 25.0, o, np.random.default_rng([0, 7]))
-    if run["start_backend"] is None:
-        pytest.skip("no real-face localiser available")
+    # mediapipe is part of the project's install (make setup), as in the other localiser tests
+    assert run["start_backend"] == "mediapipe", run["unavailable"]
     lm = run["methods"]["moaam_landmarks"]
     failed = round((1.0 - lm["gte_mean_le_0.1"]) * lm["frames"])
     assert len(run["failures"]) == failed == run["failure_summary"]["n"]

@@ -6,29 +6,10 @@ import numpy as np
 import pytest
 
 from facecast import metrics
-from facecast.aam.model import build_from_samples
 from facecast.errors import UsageError
 from facecast.fit import fitter, start, tracker
 from facecast.fit.fitter import FitSettings
-from facecast.fit.objective import KernelTables
-from facecast.studio.rig import make_rig
 from facecast.testing.scenes import render_instance
-from facecast.testing.synthetic_faces import synthetic_samples
-
-
-@pytest.fixture(scope="module")
-def model():
-    return build_from_samples(synthetic_samples(np.random.default_rng(0), 30, 128), frame=64)
-
-
-@pytest.fixture(scope="module")
-def tables(model):
-    return KernelTables.from_model(model)
-
-
-@pytest.fixture(scope="module")
-def rig():
-    return make_rig(3, angle_deg=25.0)  # left, centre, right; left + right are the stereo pair
 
 
 def _frame(model, rig, yaw_deg, seed):

@@ -4,34 +4,15 @@ import numpy as np
 import pytest
 
 from facecast import metrics
-from facecast.aam.model import build_from_samples
 from facecast.errors import UsageError
 from facecast.fit import start
 from facecast.fit.coarse import face_offset
 from facecast.fit.fitter import FitSettings, fit_frame, project_result
-from facecast.fit.objective import KernelTables
 from facecast.geometry import Camera
 from facecast.locate.multiview import multiview_start
-from facecast.studio.rig import make_rig
 from facecast.testing.scenes import render_instance
-from facecast.testing.synthetic_faces import synthetic_samples
 
 BUDGET = 1200
-
-
-@pytest.fixture(scope="module")
-def model():
-    return build_from_samples(synthetic_samples(np.random.default_rng(0), 30, 128), frame=64)
-
-
-@pytest.fixture(scope="module")
-def tables(model):
-    return KernelTables.from_model(model)
-
-
-@pytest.fixture(scope="module")
-def rig():
-    return make_rig(3, angle_deg=25.0)
 
 
 def _scene(model, rig, yaw_deg, seed, noise_px=1.5, pivot=False):

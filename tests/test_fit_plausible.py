@@ -4,23 +4,11 @@ stands; the re-posings keep the face where it is."""
 import numpy as np
 import pytest
 
-from facecast.aam.model import build_from_samples
 from facecast.errors import UsageError
 from facecast.fit import plausible
-from facecast.fit.objective import KernelTables, geometry
+from facecast.fit.objective import geometry
 from facecast.studio.rig import make_rig
 from facecast.testing.scenes import render_instance
-from facecast.testing.synthetic_faces import synthetic_samples
-
-
-@pytest.fixture(scope="module")
-def model():
-    return build_from_samples(synthetic_samples(np.random.default_rng(0), 30, 128), frame=64)
-
-
-@pytest.fixture(scope="module")
-def tables(model):
-    return KernelTables.from_model(model)
 
 
 @pytest.fixture(scope="module")

@@ -4,21 +4,8 @@ camera's points missing and with one camera's points wrong."""
 import numpy as np
 import pytest
 
-from facecast.aam.model import build_from_samples
 from facecast.errors import DataError
 from facecast.locate.multiview import MultiViewStart, multiview_start
-from facecast.studio.rig import make_rig
-from facecast.testing.synthetic_faces import synthetic_samples
-
-
-@pytest.fixture(scope="module")
-def model():
-    return build_from_samples(synthetic_samples(np.random.default_rng(0), 30, 128), frame=64)
-
-
-@pytest.fixture(scope="module")
-def rig():
-    return make_rig(3, angle_deg=25.0)
 
 
 def _truth(model, rig, yaw_deg, seed, noise_px=0.8):

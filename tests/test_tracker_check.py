@@ -26,17 +26,11 @@ def test_check_due_and_disagreement():
     assert disagreement(fit, [None, None]) == np.inf
 
 
-def test_a_drifted_track_is_refitted_from_the_localisers_landmarks(small_enrolment):
-    from enroll.gamer import gray, synthetic_capture
+def test_a_drifted_track_is_refitted_from_the_localisers_landmarks(gamer_frame):
     from facecast.fit.fitter import FitSettings, fit_frame
-    from facecast.fit.objective import KernelTables
 
-    model = small_enrolment.profile.gamer_model
-    tables = KernelTables.from_model(model)
-    head, style = small_enrolment.gamer
-    cap = synthetic_capture(head, np.zeros(len(style.scale)), small_enrolment.enrolment.captures[0].cameras,
-                            np.random.default_rng(3))
-    images, cams = [gray(i) for i in cap.images], list(cap.cameras)
+    model, tables, cap = gamer_frame.model, gamer_frame.tables, gamer_frame.capture
+    images, cams = gamer_frame.images, gamer_frame.cameras
     truth = list(cap.truth_landmarks2d)
     # A prior in the wrong place: fitted from landmarks a third of the face's height to the side.
     shift = [np.asarray(t) + [np.ptp(t[:, 1]) / 3.0, 0.0] for t in truth]

@@ -14,20 +14,16 @@ def test_refine_iter_must_not_be_negative():
         TrackSettings(refine_iter=-1)
 
 
-def test_the_polish_lowers_the_tracked_error_and_is_off_at_zero(small_enrolment):
+def test_the_polish_lowers_the_tracked_error_and_is_off_at_zero(small_enrolment, gamer_frame):
     from enroll.gamer import gray, synthetic_capture
     from facecast.fit.fitter import FitSettings, fit_frame
-    from facecast.fit.objective import KernelTables
 
-    model = small_enrolment.profile.gamer_model
-    tables = KernelTables.from_model(model)
+    model, tables, cams = gamer_frame.model, gamer_frame.tables, gamer_frame.cameras
     head, style = small_enrolment.gamer
-    cams = list(small_enrolment.enrolment.captures[0].cameras)
-    first = synthetic_capture(head, np.zeros(len(style.scale)), cams, np.random.default_rng(3))
-    prior = fit_frame(model, [gray(i) for i in first.images], cams, rng=np.random.default_rng(0),
+    prior = fit_frame(model, gamer_frame.images, cams, rng=np.random.default_rng(0),
                       tables=tables,
                       settings=FitSettings(init="landmarks", depth=True, budget_warps=300, pop_size=20),
-                      landmarks=list(first.truth_landmarks2d))
+                      landmarks=list(gamer_frame.capture.truth_landmarks2d))
     w = np.zeros(len(style.scale))
     w[0] = 0.6  # a new expression in the next frame
     nxt = synthetic_capture(head, w, cams, np.random.default_rng(4))

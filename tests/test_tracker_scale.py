@@ -20,17 +20,11 @@ def test_clamp_gene_cuts_one_interval_and_pulls_a_far_one_back():
     assert np.allclose(far.low[0], 0.0) and np.allclose(far.high[0], 1.0)  # the other genes untouched
 
 
-def test_a_tracked_fit_keeps_the_scale_in_range(small_enrolment):
-    from enroll.gamer import gray, synthetic_capture
+def test_a_tracked_fit_keeps_the_scale_in_range(gamer_frame):
     from facecast.fit.fitter import FitSettings, fit_frame
-    from facecast.fit.objective import KernelTables
 
-    model = small_enrolment.profile.gamer_model
-    tables = KernelTables.from_model(model)
-    head, style = small_enrolment.gamer
-    cap = synthetic_capture(head, np.zeros(len(style.scale)), small_enrolment.enrolment.captures[0].cameras,
-                            np.random.default_rng(3))
-    images, cams = [gray(i) for i in cap.images], list(cap.cameras)
+    model, tables, cap = gamer_frame.model, gamer_frame.tables, gamer_frame.capture
+    images, cams = gamer_frame.images, gamer_frame.cameras
     start = fit_frame(model, images, cams, rng=np.random.default_rng(0), tables=tables,
                       settings=FitSettings(init="landmarks", depth=True, budget_warps=300, pop_size=20),
                       landmarks=list(cap.truth_landmarks2d))

@@ -523,12 +523,17 @@ def _search(problem: _Problem, settings: FitSettings, begin: Start, rng: np.rand
 def _anchor(begin: Start, n_c: int, cameras) -> LandmarkAnchor:
     """The landmark anchor of a landmarks start: the localiser's points the start was fitted to, each
     camera trusted by the face's slant to it at the start (:func:`anchor.slant_trust`)."""
+    trust = slant_trust(_start_slants(begin, n_c, cameras))
+    return LandmarkAnchor.from_landmarks(begin.landmarks).trusted(trust)
+
+
+def _start_slants(begin: Start, n_c: int, cameras) -> np.ndarray:
+    """The face's yaw relative to each camera (degrees) at a start's first chromosome."""
     from ..locate.multiview import relative_yaws
 
     x0 = np.atleast_2d(begin.seed)[0]
     tz = float(x0[n_c + 6]) if x0.size > n_c + 6 else 0.0
-    trust = slant_trust(relative_yaws(x0[n_c:n_c + 6], tz, cameras))
-    return LandmarkAnchor.from_landmarks(begin.landmarks).trusted(trust)
+    return relative_yaws(x0[n_c:n_c + 6], tz, cameras)
 
 
 def _position_prior(tables: KernelTables, begin: Start, n_c: int, cameras, sigma: float
@@ -536,14 +541,10 @@ def _position_prior(tables: KernelTables, begin: Start, n_c: int, cameras, sigma
     """The position prior of a landmarks start: the start's head centroid, gained by how far every
     camera sees the start's face from the side (:func:`anchor.profile_gain`); None where some camera
     sees it within PROFILE_FROM_DEG (gain 0)."""
-    from ..locate.multiview import relative_yaws
-
-    x0 = np.atleast_2d(begin.seed)[0]
-    tz = float(x0[n_c + 6]) if x0.size > n_c + 6 else 0.0
-    gain = profile_gain(relative_yaws(x0[n_c:n_c + 6], tz, cameras))
+    gain = profile_gain(_start_slants(begin, n_c, cameras))
     if gain <= 0:
         return None
-    return PositionPrior.from_chromosome(tables, x0, sigma=sigma, gain=gain)
+    return PositionPrior.from_chromosome(tables, np.atleast_2d(begin.seed)[0], sigma=sigma, gain=gain)
 
 
 def _check_search(problem: _Problem, settings: FitSettings, begin: Start, best: np.ndarray, images, cameras,

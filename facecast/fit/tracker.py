@@ -200,7 +200,7 @@ def track_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], 
                           refine=settings.refine_iter > 0, refine_iter=max(int(settings.refine_iter), 1))
     res = fit_frame(model, images, cameras, rng=rng, settings=tracked, box=box, prior=prior, seed_sigma=sigma,
                     tables=tables)
-    if judged_error(res, cameras, settings) <= settings.lost_error:
+    if not is_lost(res, cameras, settings):
         if not check or locate is None:
             return res
         off = disagreement(res.landmarks, found())

@@ -664,10 +664,7 @@ def simplify_lod(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, tolera
     if np.asarray(uv).shape != (n, 2):
         raise RenderError(f"uv must be ({n}, 2), got {np.asarray(uv).shape}")
     if tolerance <= 0 or len(f) == 0:
-        used = np.unique(f)
-        remap = np.full(n, -1, np.int64)
-        remap[used] = np.arange(len(used))
-        return used, remap[f].astype(np.int32)
+        return _compact(f, n)
     if shapes is not None and (np.ndim(shapes) != 3 or np.shape(shapes)[1:] != (n, 3)):
         raise RenderError(f"shapes must be (s, {n}, 3), got {np.shape(shapes)}")
     P = v0[None] if shapes is None else np.concatenate([v0[None], np.asarray(shapes, dtype=np.float64)])
@@ -809,8 +806,13 @@ def simplify_lod(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, tolera
         # only the rings of the removed vertices changed: their neighbours, and the quadrics kept
         for x in rings - {a for a, _ in moves}:
             push(x)
-    out = np.array(faces_now, dtype=np.int64).reshape(-1, 3)[alive]
-    used = np.unique(out)
+    return _compact(np.array(faces_now, dtype=np.int64).reshape(-1, 3)[alive], n)
+
+
+def _compact(faces: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(f, 3) faces into n vertices -> (the used vertices' indices, in increasing order; the faces
+    as indices into them, int32)."""
+    used = np.unique(faces)
     remap = np.full(n, -1, np.int64)
     remap[used] = np.arange(len(used))
-    return used, remap[out].astype(np.int32)
+    return used, remap[faces].astype(np.int32)

@@ -14,6 +14,7 @@ from facecast.capture.sources import Capture, VideoFileSource, WebcamSource
 from facecast.cliargs import add_connect_arguments, connect_endpoints, parse_camera_indices
 from facecast.draw import draw_landmarks
 from facecast.errors import UsageError
+from services.stats import percentiles
 
 from .loop import run_loop
 
@@ -200,13 +201,6 @@ def analyzer(parser):
         return 0
 
     return run
-
-
-def percentiles(name: str, values) -> dict[str, float | None]:
-    """{name_p50, name_p90, name_p99} of ``values`` (None where there are none)."""
-    a = np.asarray(values, dtype=np.float64)
-    return {f"{name}_{q}": float(np.percentile(a, int(q[1:]))) if a.size else None
-            for q in ("p50", "p90", "p99")}
 
 
 def analyzer_localiser(name: str | None):

@@ -31,6 +31,7 @@ from protocol.codec import RejectCounter, decode_frames, decode_profile
 from protocol.keys import parse_key, pattern, profile_key
 from protocol.limits import FRAME_MAX_BYTES, ProtocolError
 from protocol.messages import Profile
+from services.stats import percentiles
 
 from .draw import AvatarDrawer, retarget
 from .playout import Playout, PlayoutConfig
@@ -78,16 +79,20 @@ class _Player:
     last_arrival: float | None = None    # receiver time of the newest frame accepted
     gaps: deque = field(default_factory=lambda: deque(maxlen=16))  # between accepted frames (s)
 
+    interval: float | None = None        # the median of ``gaps`` once there are a few, else None
+
     def arrived(self, received: float) -> None:
         """A new frame of this player was accepted at receiver time ``received``."""
         if self.last_arrival is not None and received > self.last_arrival:
             self.gaps.append(received - self.last_arrival)
+            if len(self.gaps) >= 4:
+                self.interval = float(np.median(self.gaps))
         self.last_arrival = received if self.last_arrival is None else max(received, self.last_arrival)
 
     def frame_interval(self) -> float | None:
-        """The player's usual time between frames (the median of the last gaps), None before
-        a few frames came."""
-        return float(np.median(self.gaps)) if len(self.gaps) >= 4 else None
+        """The player's usual time between frames (the median of the last gaps, kept up to date
+        as frames arrive rather than on each redraw check), None before a few frames came."""
+        return self.interval
 
 
 @dataclass(frozen=True, eq=False)
@@ -419,8 +424,7 @@ class RendererService:
                           "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
                           **delays.get(n, {})}
         times = np.array(self._pass_times).reshape(-1, 2)
-        passes = {f"{what}_{q}": float(np.percentile(times[:, k], int(q[1:]))) if len(times) else None
-                  for k, what in enumerate(("ms", "cpu_ms")) for q in ("p50", "p99")}
+        passes = {**percentiles("ms", times[:, 0], (50, 99)), **percentiles("cpu_ms", times[:, 1], (50, 99))}
         return {"counts": dict(self.counts), "playout": self.playout.counts(), "passes": passes,
                 "inbox": {"dropped": inbox.dropped, "oversize": inbox.oversize},
                 "rejected": self.rejects.counts, "players": players}
