@@ -139,15 +139,14 @@ _BORDER_MARGIN = 1e-6
 
 
 @njit(cache=True, fastmath=False)
-def population_numba(images, C, P, shape_mean, shape_basis, Ks, Rs, ts, centres, textures, soa, triangles,
-                     tri_start, bary_affine, tri_bbox, tri_moments, out, lm_out):  # pragma: no cover
-    """The fused kernel for a population in every camera at once: images (n_cam, H, W) float32, C (n, n_C),
-    P (n, 7), Ks, Rs (n_cam, 3, 3), ts, centres (n_cam, 3), textures (n, n_px) float32 the model textures
-    M(C) (made for the whole population by one matrix product, shared by the cameras), soa (4, n_px) the
-    pixels' [x, y, sx, sy] rows; out (n, n_cam, N_MOMENTS) gets the sums in ``objective.MOMENTS`` order,
-    lm_out (n_cam, n, 68, 2). A visible triangle whose warped pixel box lies inside the image takes its
-    mask moments from ``tri_moments`` and samples without bounds checks (through an unsigned flat index);
-    one that crosses the image border takes the per-pixel checks.
+def population_numba_v1(images, C, P, shape_mean, shape_basis, Ks, Rs, ts, centres, textures, soa,
+                        triangles, tri_start, bary_affine, tri_bbox, tri_moments, out,
+                        lm_out):  # pragma: no cover
+    """The first fused kernel (kernel "numba-v1", kept to compare against): one scalar pass per pixel that
+    samples and sums every moment; the same arguments and sums as :func:`population_numba`. A visible
+    triangle whose warped pixel box lies inside the image takes its mask moments from ``tri_moments`` and
+    samples without bounds checks (through an unsigned flat index); one that crosses the image border
+    takes the per-pixel checks.
     """
     n = C.shape[0]
     n_cam, h, w = images.shape
@@ -274,6 +273,217 @@ def population_numba(images, C, P, shape_mean, shape_basis, Ks, Rs, ts, centres,
                     sx = soa[2, p]
                     sy = soa[3, p]
                     a_n += 1.0
+                    a_x += sx
+                    a_y += sy
+                    a_xx += sx * sx
+                    a_xy += sx * sy
+                    a_yy += sy * sy
+                    t_m += m
+                    t_mx += m * sx
+                    t_my += m * sy
+                    t_mm += m * m
+                    b_g += g
+                    b_gx += g * sx
+                    b_gy += g * sy
+                    b_gg += g * g
+                    b_gm += g * m
+            o = out[i, k]
+            o[0] = a_n
+            o[1] = a_x
+            o[2] = a_y
+            o[3] = a_xx
+            o[4] = a_xy
+            o[5] = a_yy
+            o[6] = b_g
+            o[7] = b_gx
+            o[8] = b_gy
+            o[9] = t_m
+            o[10] = t_mx
+            o[11] = t_my
+            o[12] = b_gg
+            o[13] = t_mm
+            o[14] = b_gm
+
+
+# The default kernel's floating-point freedoms: reassociation (its sums in any order, so they run on vector
+# registers) and contraction (fused multiply-adds). Each moves a moment by a few units in its last place, the
+# objective by ~1e-15 relative, at worst a few 1e-11 (tests/test_fit_kernels.py holds it within 1e-9 of the
+# first kernel).
+_FAST = {"reassoc", "contract"}
+
+
+@njit(cache=True, fastmath=_FAST)
+def population_numba(images, C, P, shape_mean, shape_basis, Ks, Rs, ts, centres, tex_mean, tex_prod, soa,
+                     triangles, tri_start, bary_affine, tri_bbox, tri_moments, out,
+                     lm_out):  # pragma: no cover
+    """The fused kernel for a population in every camera at once: images (n_cam, H, W) float32, C (n, n_C),
+    P (n, 7), Ks, Rs (n_cam, 3, 3), ts, centres (n_cam, 3); the model textures M(C) = tex_mean + tex_prod,
+    float32, as the kernel adds them: tex_mean (n_px,) and tex_prod (n, n_px) = float32(C) @ tex_basis, one
+    matrix product for the whole population (so M is ``objective.model_texture`` to the bit), shared by
+    the cameras; soa (4, n_px) the pixels' [x, y, sx, sy] rows; out (n, n_cam, N_MOMENTS) gets the sums in
+    ``objective.MOMENTS`` order, lm_out (n_cam, n, 68, 2).
+
+    Each visible triangle takes two short loops over its pixels: (1) the warped positions, their bilinear
+    weights and flat image indices (on vector registers), (2) the four image reads, the bilinear value
+    and the sums (vector registers but for the reads). A triangle whose warped pixel box lies inside the
+    image takes its mask moments from ``tri_moments`` and reads without bounds checks, through unsigned
+    indices; one that crosses the image border keeps, in loop (1), only its pixels inside the image
+    (their shading coordinates and model texture copied alongside) and sums their mask moments in (2).
+    The same sums as :func:`population_numba_v1` up to the order of the additions and fused
+    multiply-adds.
+    """
+    n = C.shape[0]
+    n_cam, h, w = images.shape
+    n_tri = triangles.shape[0]
+    xmax = w - 1.0
+    ymax = h - 1.0
+    lo = _BORDER_MARGIN
+    vis = np.empty(n_tri, dtype=np.bool_)
+    n_pts = shape_mean.shape[0]
+    shape = np.empty((n_pts, 3))
+    world = np.empty((n_pts, 3))
+    depth = np.empty(n_pts)
+    most = 1
+    for t in range(n_tri):
+        most = max(most, tri_start[t + 1] - tri_start[t])
+    # one triangle's scratch: bilinear weights, flat indices; a border triangle's kept pixels
+    fxb = np.empty(most)
+    fyb = np.empty(most)
+    ib = np.empty(most, dtype=np.uint32)
+    sxb = np.empty(most)
+    syb = np.empty(most)
+    mb = np.empty(most, dtype=np.float32)
+    flat = images.reshape(n_cam, h * w)
+    w32 = np.int32(w)
+    h32 = np.int32(h)
+    one = np.uint64(1)
+    uw = np.uint64(w)
+    uw1 = np.uint64(w + 1)
+    xr = soa[0]
+    yr = soa[1]
+    sxr = soa[2]
+    syr = soa[3]
+    for i in range(n):
+        _shape_one(C[i], shape_mean, shape_basis, shape)
+        Mp = tex_prod[i]
+        for k in range(n_cam):
+            lm = lm_out[k, i]
+            _geometry_one(shape, P[i], Ks[k], Rs[k], ts[k], centres[k], triangles, lm, vis, world, depth)
+            img = flat[k]
+            a_n = 0.0
+            a_x = 0.0
+            a_y = 0.0
+            a_xx = 0.0
+            a_xy = 0.0
+            a_yy = 0.0
+            t_m = 0.0
+            t_mx = 0.0
+            t_my = 0.0
+            t_mm = 0.0
+            b_g = 0.0
+            b_gx = 0.0
+            b_gy = 0.0
+            b_gg = 0.0
+            b_gm = 0.0
+            for t in range(n_tri):
+                if not vis[t]:
+                    continue
+                s0 = tri_start[t]
+                s1 = tri_start[t + 1]
+                a00 = 0.0
+                a01 = 0.0
+                a02 = 0.0
+                a10 = 0.0
+                a11 = 0.0
+                a12 = 0.0
+                for j in range(3):
+                    qx = lm[triangles[t, j], 0]
+                    qy = lm[triangles[t, j], 1]
+                    a00 += qx * bary_affine[t, j, 0]
+                    a01 += qx * bary_affine[t, j, 1]
+                    a02 += qx * bary_affine[t, j, 2]
+                    a10 += qy * bary_affine[t, j, 0]
+                    a11 += qy * bary_affine[t, j, 1]
+                    a12 += qy * bary_affine[t, j, 2]
+                inside = True
+                for cx in range(2):
+                    for cy in range(2):
+                        bx = tri_bbox[t, cx]
+                        by = tri_bbox[t, 2 + cy]
+                        u = a00 * bx + a01 * by + a02
+                        v = a10 * bx + a11 * by + a12
+                        if not (u >= lo and u <= xmax - lo and v >= lo and v <= ymax - lo):
+                            inside = False
+                # unsigned table indices: with signed ones numba corrects negative indices lane by lane, which
+                # keeps the loops below from loading whole vectors
+                u0 = np.uint64(s0)
+                if inside:
+                    nq = s1 - s0
+                    for q in range(nq):  # (1)
+                        x = xr[u0 + np.uint64(q)]
+                        y = yr[u0 + np.uint64(q)]
+                        u = a00 * x + a01 * y + a02
+                        v = a10 * x + a11 * y + a12
+                        x0 = np.int32(u)  # u, v > 0 inside the image: truncation is the floor
+                        y0 = np.int32(v)
+                        fxb[q] = u - x0
+                        fyb[q] = v - y0
+                        ib[q] = np.uint32(y0 * w32 + x0)
+                    a_n += tri_moments[t, 0]
+                    a_x += tri_moments[t, 1]
+                    a_y += tri_moments[t, 2]
+                    a_xx += tri_moments[t, 3]
+                    a_xy += tri_moments[t, 4]
+                    a_yy += tri_moments[t, 5]
+                    for q in range(nq):  # (2)
+                        ffx = fxb[q]
+                        c = np.uint64(ib[q])  # unsigned: no negative-index wraparound
+                        v00 = img[c]
+                        v10 = img[c + uw]
+                        top = v00 + (img[c + one] - v00) * ffx
+                        g = top + ((v10 + (img[c + uw1] - v10) * ffx) - top) * fyb[q]
+                        m = np.float64(tex_mean[u0 + np.uint64(q)] + Mp[u0 + np.uint64(q)])
+                        sx = sxr[u0 + np.uint64(q)]
+                        sy = syr[u0 + np.uint64(q)]
+                        t_m += m
+                        t_mx += m * sx
+                        t_my += m * sy
+                        t_mm += m * m
+                        b_g += g
+                        b_gx += g * sx
+                        b_gy += g * sy
+                        b_gg += g * g
+                        b_gm += g * m
+                    continue
+                nq = 0
+                for pp in range(s1 - s0):  # (1), keeping the pixels inside the image
+                    p = u0 + np.uint64(pp)
+                    x = xr[p]
+                    y = yr[p]
+                    u = a00 * x + a01 * y + a02
+                    v = a10 * x + a11 * y + a12
+                    if not (u >= 0.0 and u <= xmax and v >= 0.0 and v <= ymax):
+                        continue
+                    x0 = min(np.int32(u), w32 - 2)
+                    y0 = min(np.int32(v), h32 - 2)
+                    fxb[nq] = u - x0
+                    fyb[nq] = v - y0
+                    ib[nq] = np.uint32(y0 * w32 + x0)
+                    sxb[nq] = sxr[p]
+                    syb[nq] = syr[p]
+                    mb[nq] = tex_mean[p] + Mp[p]
+                    nq += 1
+                a_n += nq
+                for q in range(nq):  # (2)
+                    ffx = fxb[q]
+                    c = np.uint64(ib[q])
+                    v00 = img[c]
+                    v10 = img[c + uw]
+                    top = v00 + (img[c + one] - v00) * ffx
+                    g = top + ((v10 + (img[c + uw1] - v10) * ffx) - top) * fyb[q]
+                    m = np.float64(mb[q])
+                    sx = sxb[q]
+                    sy = syb[q]
                     a_x += sx
                     a_y += sy
                     a_xx += sx * sx

@@ -20,11 +20,13 @@ One *warp* is one chromosome sampled in one camera; :class:`Evaluation` reports 
 
 The default ("numba") kernel evaluates a population in all cameras in one call: the population's model
 textures are one matrix product, shared by the cameras; a visible triangle whose warped pixel box lies
-inside the image adds its precomputed mask moments and samples without bounds checks, summing the
-moments as it samples; the errors are finished in compiled code (both compiled kernels are in
-:mod:`facecast.fit.kernels`). The numpy
-kernel (and :func:`reference_errors`, a plain loop through the model) are the references it is tested
-against. :func:`subsample_tables` gives a sparser pixel grid for cheaper warps (tracking).
+inside the image adds its precomputed mask moments and samples without bounds checks; each triangle's
+pixels go through two short loops that run on vector registers (positions and bilinear weights, then
+the image reads and the sums); the errors are finished in compiled code (the compiled kernels are in
+:mod:`facecast.fit.kernels`). "numba-v1", the first fused kernel (one scalar pass per pixel), gives the
+same values within 1e-10 relative and is kept to compare against. The numpy kernel (and
+:func:`reference_errors`, a plain loop through the model) are the references they are tested against.
+:func:`subsample_tables` gives a sparser pixel grid for cheaper warps (tracking).
 """
 
 from __future__ import annotations
@@ -36,10 +38,11 @@ import numpy as np
 
 from ..errors import DataError, UsageError
 from ..geometry import Camera, euler_to_matrix_batch
-from .kernels import HIDDEN_COST, PENALTY, finish_numba, population_numba
+from .kernels import HIDDEN_COST, PENALTY, finish_numba, population_numba, population_numba_v1
 
 N_POSE = 6
-KERNELS = ("numba", "numpy", "remap")
+KERNELS = ("numba", "numpy", "remap", "numba-v1")
+_FUSED = ("numba", "numba-v1")
 
 
 @dataclass(frozen=True, eq=False)
@@ -291,9 +294,10 @@ def camera_errors(tables: KernelTables, image, camera: Camera, X, min_visible: f
                   ) -> tuple[np.ndarray, np.ndarray]:
     """Errors of a population in one camera: X (n, n_C + 6 [+ 1]) -> (errors (n,), n_visible (n,) int).
 
-    kernel: "numba" (default, one pass), "numpy" (vectorised reference) or "remap" (cv2.remap for
-    the sampling, numpy for the rest). ``M`` (n, n_px) may pass precomputed model textures in the
-    tables' pixel order (shared between cameras) to the numpy kernels; the numba kernel makes its own.
+    kernel: "numba" (default, the fused kernel), "numpy" (vectorised reference), "remap" (cv2.remap
+    for the sampling, numpy for the rest) or "numba-v1" (the first fused kernel, kept to compare
+    against). ``M`` (n, n_px) may pass precomputed model textures in the tables' pixel order (shared
+    between cameras) to the numpy kernels; the fused kernels make their own.
     detrend: remove the best shading plane from both textures before comparing them (default; see
     :func:`moments_to_errors`), else z-score them (the paper's photometric normalisation).
     """
@@ -301,8 +305,8 @@ def camera_errors(tables: KernelTables, image, camera: Camera, X, min_visible: f
         raise UsageError(f"kernel must be one of {KERNELS}, got {kernel!r}")
     img = _prepare_image(image)
     X = np.atleast_2d(np.asarray(X, dtype=np.float64))
-    if kernel == "numba":  # the fused kernel computes M itself
-        mom = np.ascontiguousarray(fused_moments(tables, img[None], [camera], X)[:, 0])
+    if kernel in _FUSED:  # the fused kernels compute M themselves
+        mom = np.ascontiguousarray(fused_moments(tables, img[None], [camera], X, kernel)[:, 0])
         err = np.empty(len(mom))
         finish_numba(mom, tables.n_pixels, float(min_visible), bool(detrend), err)
         return err, mom[:, 0].astype(np.int64)
@@ -320,20 +324,31 @@ def camera_errors(tables: KernelTables, image, camera: Camera, X, min_visible: f
     return moments_to_errors(mom, tables.n_pixels, min_visible, detrend), mask.sum(axis=1).astype(np.int64)
 
 
-def fused_moments(tables: KernelTables, images: np.ndarray, cameras: Sequence[Camera], X: np.ndarray
-                  ) -> np.ndarray:
+def fused_moments(tables: KernelTables, images: np.ndarray, cameras: Sequence[Camera], X: np.ndarray,
+                  kernel: str = "numba") -> np.ndarray:
     """The fused kernel's moments: images (n_cam, H, W) float32, X (n, d) -> (n, n_cam, N_MOMENTS).
 
-    The population's model textures M(C) are one matrix product (:func:`model_texture`), shared by the
-    cameras."""
+    The population's model textures M(C) are one matrix product (:func:`model_texture`; the default kernel
+    adds its mean as it reads), shared by the cameras. kernel: "numba" (:func:`kernels.population_numba`)
+    or "numba-v1" (the first fused kernel)."""
     C, P = split(X, tables.n_params)
     n_cam = len(cameras)
     out = np.empty((len(X), n_cam, N_MOMENTS))
     lm = np.empty((n_cam, len(X), tables.shape_mean.shape[0], 2))
     Ks, Rs, ts, centres = _camera_arrays(tuple(cameras))
     C = np.ascontiguousarray(C)
+    if images.shape[1] * images.shape[2] >= 2**31:
+        raise DataError(f"images of {images.shape[1]}x{images.shape[2]} pixels are too large for the fused "
+                        "kernels' 32-bit pixel indices")
+    if kernel == "numba-v1":
+        population_numba_v1(images, C, P, tables.shape_mean, tables.shape_basis, Ks, Rs, ts, centres,
+                            model_texture(tables, C), tables.soa, tables.triangles, tables.tri_start,
+                            tables.bary_affine, tables.tri_bbox, tables.tri_moments, out, lm)
+        return out
+    # model_texture's product; the kernel adds the mean as it reads (the same float32 sum)
+    prod = np.asarray(C, dtype=np.float32) @ tables.tex_basis
     population_numba(images, C, P, tables.shape_mean, tables.shape_basis, Ks, Rs, ts, centres,
-                     model_texture(tables, C), tables.soa, tables.triangles, tables.tri_start,
+                     tables.tex_mean, prod, tables.soa, tables.triangles, tables.tri_start,
                      tables.bary_affine, tables.tri_bbox, tables.tri_moments, out, lm)
     return out
 
@@ -408,15 +423,15 @@ def evaluate(tables: KernelTables, X, images: Sequence, cameras: Sequence[Camera
     X = np.atleast_2d(np.asarray(X, dtype=np.float64))
     F = np.empty((len(X), len(cameras)))
     vis = np.empty((len(X), len(cameras)), dtype=np.int64)
-    if kernel == "numba":
+    if kernel in _FUSED:
         stack = images if isinstance(images, np.ndarray) and images.ndim == 3 and images.dtype == np.float32 \
             else stack_images(images)
         if stack is not None:
-            mom = fused_moments(tables, stack, cameras, X)
+            mom = fused_moments(tables, stack, cameras, X, kernel)
             finish_numba(mom.reshape(-1, N_MOMENTS), tables.n_pixels, float(min_visible), bool(detrend),
                          F.reshape(-1))
             return Evaluation(F=F, n_visible=mom[:, :, 0].astype(np.int64), warps=len(X) * len(cameras))
-    M = None if kernel == "numba" else model_texture(tables, X[:, : tables.n_params])
+    M = None if kernel in _FUSED else model_texture(tables, X[:, : tables.n_params])
     for k, (img, cam) in enumerate(zip(images, cameras, strict=True)):
         F[:, k], vis[:, k] = camera_errors(tables, img, cam, X, min_visible, kernel, M, detrend)
     return Evaluation(F=F, n_visible=vis, warps=len(X) * len(cameras))
