@@ -21,8 +21,12 @@ gamer showed, read back from its own C_G (enroll.enrolment.shown_weights; ``--as
 asked-for expression, as before the read-back existed): those variants are named
 "<fit>+follow" and the enrolment's default is one of them (``default_variant``); the paper's ATM from the
 key expressions alone is measured beside it under ``keys_only`` (its fidelity figures, stages and
-one-sided expressions). ``goal_met``: every avatar within GOAL_EXPR_MEAN, GOAL_EXPR_P95 and every
-one-sided expression recognisable (GOAL_GAUGES within GOAL_AU). The picture strip shows the one-sided
+one-sided expressions), and under ``paper`` with the paper's C_G too (the plain projection of shape and
+texture, enroll.gamer.appearance_params with emphasis 1, and the gamer model counted from its key
+expressions' mean, not recentred by enroll.enrolment.gamer_offset): the whole paper chain.
+``--shape-emphasis`` and ``--no-recentre`` change those two steps of enrolment. ``goal_met``: every
+avatar within GOAL_EXPR_MEAN, GOAL_EXPR_P95 and every one-sided expression recognisable (GOAL_GAUGES
+within GOAL_AU). The picture strip shows the one-sided
 expressions at full weight, then four performance frames.
 """
 
@@ -74,6 +78,8 @@ class RetargetBench:
     avatar_variance: float | None = None
     gamer_variance: float | None = None
     shape_weight: float | None = None
+    shape_emphasis: float | None = None
+    recentre: bool = True
     follow_frames: int | None = None
     relabel: bool = True
     cache: Path | None = None
@@ -366,6 +372,8 @@ def run_retarget(cfg: RetargetBench) -> dict:
         avatar_variance=base.avatar_variance if cfg.avatar_variance is None else cfg.avatar_variance,
         variance=base.variance if cfg.gamer_variance is None else cfg.gamer_variance,
         shape_weight=base.shape_weight if cfg.shape_weight is None else cfg.shape_weight,
+        shape_emphasis=base.shape_emphasis if cfg.shape_emphasis is None else cfg.shape_emphasis,
+        recentre=cfg.recentre,
         follow_frames=base.follow_frames if cfg.follow_frames is None else cfg.follow_frames)
     if settings.follow_frames < 0:
         raise UsageError("--follow-frames must be 0 (off) or more")
@@ -404,6 +412,7 @@ def run_retarget(cfg: RetargetBench) -> dict:
     out: dict = {"k": cfg.k, "hdb_frames": cfg.hdb_frames, "frames": cfg.frames, "seed": cfg.seed,
                  "fps": PERF_FPS, "window_frames": window, "avatar_variance": settings.avatar_variance,
                  "gamer_variance": settings.variance, "shape_weight": settings.shape_weight,
+                 "shape_emphasis": settings.shape_emphasis, "recentre": settings.recentre,
                  "follow_frames": settings.follow_frames, "relabel": cfg.relabel,
                  "default_variant": "/".join(default),
                  "selectors": {}, "avatars": {}}
@@ -435,18 +444,27 @@ def run_retarget(cfg: RetargetBench) -> dict:
         dbs = {"truth": enr.database}
         if enr.fitted is not None:
             dbs["none"] = build_gamer_database(caps, enr.fitted, variance=settings.variance,
-                                               shape_weight=settings.shape_weight)
+                                               shape_weight=settings.shape_weight,
+                                               shape_emphasis=settings.shape_emphasis)
             fit_err = [np.mean(np.linalg.norm(f.landmarks2d - c.truth_landmarks2d, axis=-1))
                        for f, c in zip(enr.fitted, caps, strict=True)]
             out["selectors"][selector]["generic_fit_px"] = float(np.mean(fit_err))
+        def params_of(model, captures, lam=settings.shape_emphasis):
+            return np.stack([gamer_params(model, c, from_truth(c), lam) for c in captures])
+
         for ft, gdb in dbs.items():
-            CG = np.stack([gamer_params(gdb.model, c, from_truth(c)) for c in perf])
+            CG = params_of(gdb.model, perf)
             CG_follow = None if follow is None else enr.follow_CG if ft == "truth" else \
-                np.stack([gamer_params(gdb.model, c, from_truth(c)) for c in follow.captures])
+                params_of(gdb.model, follow.captures)
             gamer[(selector, ft)] = (gdb, CG, CG_follow)
             if (selector, ft) == DEFAULT_VARIANT[:2]:
-                gamer["decoder"] = np.stack([gamer_params(gdb.model, c, from_truth(c)) for c in dec_perf])
-                gamer["asymmetric"] = np.stack([gamer_params(gdb.model, c, from_truth(c)) for c in asym_perf])
+                gamer["decoder"] = params_of(gdb.model, dec_perf)
+                gamer["asymmetric"] = params_of(gdb.model, asym_perf)
+                if settings.shape_emphasis != 1.0 or enr.offset is not None:
+                    # the paper's C_G: the plain projection, counted from the key expressions' mean
+                    back = 0.0 if enr.offset is None else enr.offset
+                    gamer["paper"] = (params_of(gdb.model, caps, 1.0) + back,
+                                      params_of(gdb.model, perf, 1.0) + back)
         for n, am in avatars.items():
             gamer[(selector, "avatar", n)] = am
 
@@ -509,6 +527,11 @@ def run_retarget(cfg: RetargetBench) -> dict:
                         res["asymmetric"] = asymmetric_report(
                             avatar, am, atm, setup, gamer["asymmetric"],
                             oracle_CA(avatar, am, asym_shown), asym, asym_shown)
+                        if "paper" in gamer:  # the paper's chain: its C_G, its ATM from the keys
+                            CGk_p, CG_p = gamer["paper"]
+                            V_p = am.vertex_map.vertices(fit_player_atm(CGk_p, am).apply(CG_p))
+                            paper = fidelity(avatar, setup, V_p, V_shown, window)
+                            res["paper"] = {k: paper[k] for k in ("expr_rel_mean", "expr_rel_p95", "regions")}
                         res["n_avatar"] = atm.n_avatar
                         res["n_gamer"] = atm.n_gamer
                         key_fit = np.linalg.norm(atm.apply(gdb.C_G) - am.C_A) / np.linalg.norm(am.C_A)
@@ -517,6 +540,14 @@ def run_retarget(cfg: RetargetBench) -> dict:
                             apply_us = atm_apply_us(atm)
                         if len(fit_CG):
                             res["fit"] = _stats(_errors(am, atm, fit_CG, V_true[:cfg.fit_frames]))
+                            # the chain from the person-specific fit's C_G, and from the truth's on the
+                            # same frames
+                            nf = cfg.fit_frames
+                            res["fit"]["expr_rel_mean"] = relative_error(
+                                am.vertex_map.vertices(atm.apply(fit_CG)), V_shown[:nf], setup.neutral,
+                                setup.mask)
+                            res["fit"]["truth_expr_rel_mean"] = relative_error(
+                                V_out[:nf], V_shown[:nf], setup.neutral, setup.mask)
                         if cfg.strip is not None and n == names[0]:
                             rows = [(c, g, w) for c, g, w in zip(asym_perf, gamer["asymmetric"],
                                                                  asym.values(), strict=True)][:len(full)]
@@ -602,6 +633,11 @@ def retarget(parser):
                         help="variance the gamer model keeps (default: enrolment's)")
     parser.add_argument("--shape-weight", type=float, default=None,
                         help="the gamer model's shape weight (default: enrolment's)")
+    parser.add_argument("--shape-emphasis", type=float, default=None,
+                        help="how many times C_G from known landmarks weighs the shape against the texture "
+                             "(default: enrolment's; 1: the plain projection)")
+    parser.add_argument("--no-recentre", action="store_true",
+                        help="keep the gamer model's parameters counted from its key expressions' mean")
     parser.add_argument("--follow-frames", type=int, default=None,
                         help="frames of enrolment's follow-along performance the ATMs also learn from "
                              "(default: enrolment's; 0: the key expressions alone)")
@@ -619,7 +655,8 @@ def retarget(parser):
                             hdb_frames=args.hdb_frames, frames=args.frames, fit_frames=args.fit_frames,
                             budget_warps=args.budget, decoder_frames=args.decoder_frames,
                             avatar_variance=args.avatar_variance, gamer_variance=args.gamer_variance,
-                            shape_weight=args.shape_weight, follow_frames=args.follow_frames,
+                            shape_weight=args.shape_weight, shape_emphasis=args.shape_emphasis,
+                            recentre=not args.no_recentre, follow_frames=args.follow_frames,
                             relabel=not args.asked_labels, cache=args.cache, strip=strip, quiet=args.quiet)
         result = run_retarget(cfg)
         result["strip"] = str(strip)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +27,7 @@ from .avatar import (
 from .database import KeyExpressions, load_or_build_human, select_keys
 from .gamer import (
     FINE_TUNE,
+    SHAPE_EMPHASIS,
     GamerDatabase,
     GamerStyle,
     Localised,
@@ -39,6 +40,7 @@ from .gamer import (
     imitate,
     load_or_build_generic,
     localise,
+    recentre,
     synthetic_capture,
     write_landmark_files,
 )
@@ -63,9 +65,11 @@ DEFAULT_LOCALISER = "mediapipe"
 # shrinkage of the forward model's residual covariance. On the synthetic gamer (seed 0, cartoon, 28 keys +
 # 200 follow-along frames) the read-back halved the label error (mean |asked - shown| 0.037 -> 0.015 on
 # the asked units) and the ATM's held-out relative expression error fell from 0.40 to 0.28; 0.05-0.3 for
-# the prior and 1-3 iterations were within 0.06 of each other, 3 iterations best.
+# the prior and 1-3 iterations were within 0.06 of each other, 3 iterations best. With C_G from the
+# shape-weighed projection (gamer.SHAPE_EMPHASIS) 10 iterations beat 3 on seeds 0 and 1 (every avatar,
+# with the gamer model recentred: 0.092-0.141 -> 0.074-0.099 and 0.116-0.122 -> 0.110-0.114).
 SHOWN_PRIOR_SD = 0.1
-SHOWN_ITERATIONS = 3
+SHOWN_ITERATIONS = 10
 SHOWN_SHRINK = 0.1
 
 
@@ -86,6 +90,14 @@ class EnrolSettings:
     variance: float = 1.0  # the gamer model: every mode, cut to the Frame budget (gamer.MAX_GAMER_PARAMS)
     avatar_variance: float = 1.0  # every mode: k - 1 parameters, so the vertex map is exact on the keys
     shape_weight: float = 4.0  # the gamer model's shape weight (gamer.SHAPE_WEIGHT)
+    # C_G of captures with known landmarks weighs the shape this many times the texture
+    # (gamer.SHAPE_EMPHASIS; 1: the plain projection, AAM.params)
+    shape_emphasis: float = SHAPE_EMPHASIS
+    # With a follow-along, the gamer model's parameters are counted from the expression the avatars'
+    # key expressions show on average (gamer_offset), so that each linear ATM needs no constant term
+    # (bench retarget seeds 0 / 1: 0.094-0.103 / 0.178-0.181 -> 0.074-0.099 / 0.110-0.114, as close as an
+    # affine ATM, without a constant in the profile or on the wire).
+    recentre: bool = True
     fit_init: str | None = None  # fit_frame's init ("coarse", "box", "landmarks"); None: see localiser
     # The real-face localiser (a facecast.locate backend name) whose landmarks start the generic fits
     # (init "landmarks" unless fit_init says otherwise); None: no localiser, the fitter's default start.
@@ -248,20 +260,23 @@ def row_space(am: AvatarModel, C_A: np.ndarray) -> np.ndarray:
 
 
 def follow_along_CG(model, follow: FollowAlong, fine_tune: str, rng: np.random.Generator,
-                    quiet: bool = True, track=None) -> tuple[np.ndarray, np.ndarray]:
+                    quiet: bool = True, track=None,
+                    shape_emphasis: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """C_G of each follow-along frame under the gamer model -> (CG (n_kept, m), kept (n_kept,) indices).
 
     fine_tune "truth": from the synthetic gamer's true landmarks, as the key expressions were; otherwise
     the gamer model tracks the performance as the analyzer will, and frames where the track was lost
     (error above the tracker's lost_error, after re-initialising) are left out. track: the tracker's
-    facecast.fit.tracker.TrackSettings (None: its defaults, the analyzer's)."""
+    facecast.fit.tracker.TrackSettings (None: its defaults, the analyzer's); shape_emphasis: of the
+    "truth" parameters (gamer.gamer_params; None: gamer.SHAPE_EMPHASIS)."""
     from facecast.fit.objective import KernelTables
     from facecast.fit.tracker import TrackSettings, track_frame
 
-    from .gamer import gamer_params, gray
+    from .gamer import SHAPE_EMPHASIS, gamer_params, gray
 
     if fine_tune == "truth":
-        CG = np.stack([gamer_params(model, c, from_truth(c)) for c in follow.captures])
+        lam = SHAPE_EMPHASIS if shape_emphasis is None else shape_emphasis
+        CG = np.stack([gamer_params(model, c, from_truth(c), lam) for c in follow.captures])
         return CG, np.arange(len(CG))
     track = TrackSettings() if track is None else track
     tables = KernelTables.from_model(model)
@@ -350,6 +365,28 @@ def fit_player_atm(CG_keys: np.ndarray, am: AvatarModel, method: str = "least_sq
     return fit_atm(CG, CA, method, avatar_metric(am))
 
 
+def gamer_offset(CG: np.ndarray, avatars: Sequence[AvatarModel], weights: np.ndarray) -> np.ndarray:
+    """The gamer parameters (m,) to count C_G from so that linear ATMs need no constant term.
+
+    CG: (n, m) the key expressions' and follow-along frames' C_G; weights: (n, n_aus) what each showed
+    (shown_weights). Every avatar's C_A is a linear function of the action units counted from the mean of
+    its key expressions (C_A = 0 there); a gamer's C_G is counted from the mean of what they showed for
+    the keys, which differs from what was asked (imitation noise, clipping). An affine map
+    ``C_A = A·C_G + b`` is fitted per avatar, and the offset u is the one gamer-side shift that takes every
+    constant term away at once, ``A·u + b ≈ 0``, least squares in the avatars' vertices (all avatars are
+    built from the same key expressions, so one shift serves them all). Then ``C_G − u`` maps linearly."""
+    X = np.asarray(CG, dtype=np.float64)
+    rows, rhs = [], []
+    for am in avatars:
+        atm = fit_least_squares(X, prompted_params(am, weights), affine=True)
+        D = np.asarray(am.vertex_map.D, dtype=np.float64)
+        bias = atm.mean_a - atm.A0 @ atm.mean_g
+        rows.append(D @ atm.A0)
+        rhs.append(-D @ bias)
+    u, *_ = np.linalg.lstsq(np.concatenate(rows), np.concatenate(rhs), rcond=None)
+    return u
+
+
 def avatar_metric(am: AvatarModel) -> np.ndarray:
     """(n, n) D^T D of the avatar's vertex map: a C_A difference e costs e^T M e, its squared vertex error."""
     D = np.asarray(am.vertex_map.D, dtype=np.float64)
@@ -383,6 +420,9 @@ class Enrolment:
     fitted: tuple[Localised, ...] | None
     follow_CG: np.ndarray | None = None  # (n, m) the follow-along frames' C_G the ATMs learnt from
     follow_prompts: np.ndarray | None = None  # (n, n_aus) their prompts
+    # (m,) gamer_offset the gamer model was recentred by (C_G here = C_G of the keys' model - offset),
+    # None when it was not
+    offset: np.ndarray | None = None
 
 
 def synthetic_gamer(seed: int = 0):
@@ -500,15 +540,24 @@ def enrol_player(player: str, avatars: Sequence[AvatarModel], captures: Sequence
                     "then press Enter")
         located = tuple(from_files(work_dir, i, cap, source=fine_tune) for i, cap in enumerate(captures))
     gdb = build_gamer_database(captures, located, variance=settings.variance,
-                               shape_weight=settings.shape_weight)
-    CG_follow, prompts = None, None
+                               shape_weight=settings.shape_weight, shape_emphasis=settings.shape_emphasis)
+    CG_follow, prompts, offset = None, None, None
     if follow is not None and len(follow.captures):
-        CG_follow, kept = follow_along_CG(gdb.model, follow, fine_tune, rng, quiet)
+        CG_follow, kept = follow_along_CG(gdb.model, follow, fine_tune, rng, quiet,
+                                          shape_emphasis=settings.shape_emphasis)
         prompts = np.asarray(follow.prompts, dtype=np.float64)[kept]
+        if settings.recentre:
+            CG_all = np.concatenate([gdb.C_G, CG_follow])
+            shown = shown_weights(CG_all, np.concatenate([np.asarray(avatars[0].weights, dtype=np.float64),
+                                                          prompts]))
+            offset = gamer_offset(CG_all, avatars, shown)
+            gdb = replace(gdb, model=recentre(gdb.model, offset), C_G=gdb.C_G - offset)
+            CG_follow = CG_follow - offset
     atms = {am.name: fit_player_atm(gdb.C_G, am, method, CG_follow, prompts) for am in avatars}
     hashes = {f"{AVATAR_FILE_KEY}{name}": h for name, h in (avatar_hashes or {}).items()}
     info = {"fine_tune": fine_tune, "k": k, "atm": method, "landmarks": gdb.source,
-            "follow_frames": 0 if prompts is None else int(len(prompts))}
+            "follow_frames": 0 if prompts is None else int(len(prompts)),
+            "shape_emphasis": settings.shape_emphasis, "recentred": offset is not None}
     if fitted is not None:
         info["fit_start"] = opts.get("init", "default")
         if localiser is not None:
@@ -522,7 +571,7 @@ def enrol_player(player: str, avatars: Sequence[AvatarModel], captures: Sequence
     profile = PlayerProfile(player=player, gamer_model=gdb.model, atms=atms, ranges=make_ranges(gdb.C_G),
                             key_CG=gdb.C_G, model_hashes=hashes, info=info, units=units)
     return Enrolment(profile=profile, database=gdb, captures=tuple(captures), located=located, fitted=fitted,
-                     follow_CG=CG_follow, follow_prompts=prompts)
+                     follow_CG=CG_follow, follow_prompts=prompts, offset=offset)
 
 
 def avatar_file_hashes(avatars_dir: str | os.PathLike, names: Sequence[str]) -> dict[str, str]:

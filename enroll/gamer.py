@@ -34,6 +34,17 @@ MAX_GAMER_PARAMS = 24
 # not expression; weighing the shape 4x cut the held-out relative expression error from 0.29 to 0.21
 # (bench retarget, cartoon).
 SHAPE_WEIGHT = 4.0
+# C_G of a capture whose landmarks are known (key expressions, follow-along, benchmarks) is the model's
+# parameter vector that best explains its shape and texture, the shape residual weighed this many times
+# the texture's (1 is the plain orthogonal projection, AAM.params). The blended texture of a held-out
+# expression is mostly outside what the key expressions' textures span, and in the plain projection
+# that residual leaks into C_G as spurious expression; a fitted model whose landmarks are right has its
+# shape from C_G, so the shape is what C_G must reproduce. On the synthetic gamer (bench retarget, seeds
+# 0 and 1, every avatar) the best affine read-out of the expression from C_G fell from 0.24-0.32 / 0.12-0.13
+# to 0.06-0.08 / 0.06 at 100 and 0.03-0.05 at 1000; the whole chain's worst case over those seeds and
+# avatars (recentred, 10 read-back iterations) was 0.17 / 0.13 / 0.11 / 0.15 at 30 / 100 / 300 / 1000.
+# The model itself (its modes, what a tracker fits) does not depend on it.
+SHAPE_EMPHASIS = 300.0
 GENERIC_KIND = "facecast-generic"
 FRONTAL_SIZE = 128
 
@@ -400,15 +411,30 @@ def reweigh_shape(model, shapes3d: np.ndarray, images, landmarks2d: np.ndarray, 
     return dc_replace(model, Ws=Ws, appearance_pca=pca)
 
 
+def recentre(model, offset: np.ndarray):
+    """``model`` with its appearance parameters counted from ``offset`` (m,): a sample whose parameters
+    were C has C - offset in the new model, and every C - offset reconstructs the same shape and texture
+    as C did (the combined PCA's mean moves by offset along its modes)."""
+    from dataclasses import replace as dc_replace
+
+    a = model.appearance_pca
+    u = np.asarray(offset, dtype=np.float64)
+    if u.shape != (a.n_components,) or not np.all(np.isfinite(u)):
+        raise UsageError(f"the offset must be {a.n_components} finite appearance parameters, got shape "
+                         f"{u.shape}")
+    return dc_replace(model, appearance_pca=dc_replace(a, mean=a.mean + u @ a.components))
+
+
 def build_gamer_database(captures: Sequence[StereoCapture], located: Sequence[Localised],
                          variance: float = 0.95, frame: int = 64,
                          max_params: int = MAX_GAMER_PARAMS,
-                         shape_weight: float = SHAPE_WEIGHT) -> GamerDatabase:
+                         shape_weight: float = SHAPE_WEIGHT,
+                         shape_emphasis: float = SHAPE_EMPHASIS) -> GamerDatabase:
     """The person-specific model from the localised key-expression captures -> C_G.
 
     The model keeps ``variance`` of each PCA and at most ``max_params`` appearance parameters (the wire
     Frame's budget); its appearance parameters weigh the shape ``shape_weight`` times AAM.build's balance
-    (reweigh_shape)."""
+    (reweigh_shape). C_G comes from gamer_params with ``shape_emphasis``."""
     from facecast.aam.model import AAM
 
     if len(captures) != len(located) or len(captures) < 3:
@@ -426,7 +452,8 @@ def build_gamer_database(captures: Sequence[StereoCapture], located: Sequence[Lo
         model = reweigh_shape(model, shapes, images, lm2, shape_weight, variance, max_params)
     model = cap_modes(model, max_params)
     # C_G by the same path as any later frame (gamer_params), so key expressions and performances match.
-    C_G = np.stack([gamer_params(model, cap, loc) for cap, loc in zip(captures, located, strict=True)])
+    C_G = np.stack([gamer_params(model, cap, loc, shape_emphasis)
+                    for cap, loc in zip(captures, located, strict=True)])
     sources = sorted({loc.source for loc in located})
     return GamerDatabase(shapes=shapes, images=tuple(images), landmarks2d=lm2, model=model, C_G=C_G,
                          source="+".join(sources))
@@ -438,11 +465,36 @@ def _delaunay(points: np.ndarray) -> np.ndarray:
     return Delaunay(np.asarray(points, dtype=np.float64)).simplices
 
 
-def gamer_params(model, capture: StereoCapture, loc: Localised) -> np.ndarray:
+def appearance_params(model, shape3d: np.ndarray, texture: np.ndarray,
+                      shape_emphasis: float = SHAPE_EMPHASIS) -> np.ndarray:
+    """The appearance parameters that best explain a sample: shape3d (..., 68, 3) aligned to the model
+    frame, texture (..., n_px) normalised -> C (..., m), minimising
+    ``shape_emphasis² · |Ws·b_s − shape part of C|² + |b_g − texture part of C|²`` (b_s, b_g the sample's
+    shape and texture PCA parameters). ``shape_emphasis`` 1 is AAM.params (the orthogonal projection)."""
+    if not (np.isfinite(shape_emphasis) and shape_emphasis > 0):
+        raise UsageError(f"the shape emphasis must be a positive number, got {shape_emphasis!r}")
+    if shape_emphasis == 1.0:
+        return model.params(shape3d, texture)
+    s = np.asarray(shape3d, dtype=np.float64)
+    b_s = model.shape_pca.project(s.reshape(s.shape[:-2] + (-1,)))
+    b_g = model.texture_pca.project(texture)
+    a = model.appearance_pca
+    x = np.concatenate([b_s * model.Ws, b_g], axis=-1) - a.mean
+    w2 = np.ones(a.dim)
+    w2[: model.n_shape] = float(shape_emphasis) ** 2
+    Q = a.components  # (m, d) orthonormal rows
+    M = (Q * w2) @ Q.T
+    return np.linalg.solve(M, (Q * w2) @ np.moveaxis(x, -1, 0).reshape(a.dim, -1)).T.reshape(
+        x.shape[:-1] + (a.n_components,))
+
+
+def gamer_params(model, capture: StereoCapture, loc: Localised,
+                 shape_emphasis: float = SHAPE_EMPHASIS) -> np.ndarray:
     """C_G of any capture under the gamer model, from its localisation (e.g. the ground truth). -> (m,)
 
-    The cameras' images are blended straight into the model's reference frame.
+    The cameras' images are blended straight into the model's reference frame; the parameters are
+    appearance_params (the shape weighed ``shape_emphasis`` times; 1: AAM.params).
     """
     tex = blend_texture(capture, loc.world, loc.landmarks2d, model.ref)
     aligned, _ = model.align_shape(loc.world)
-    return model.params(aligned, model.normalise_texture(tex.astype(np.float32)))
+    return appearance_params(model, aligned, model.normalise_texture(tex.astype(np.float32)), shape_emphasis)

@@ -28,9 +28,17 @@ def test_bench_retarget_small(tmp_path, gamer_actor, enrol_cache):
     # enrolment's default learns from the follow-along; the paper's keys-only ATM is measured beside it
     assert out["follow_frames"] == 12 and out["default_variant"] == "hull+units/truth/least_squares+follow"
     assert out["relabel"] is True  # the follow-along ATMs learn what the gamer showed (shown_weights)
+    from enroll.gamer import SHAPE_EMPHASIS
+
+    assert out["shape_emphasis"] == SHAPE_EMPHASIS and out["recentre"] is True
     assert r["err_mean"] == r["variants"]["hull+units/truth/least_squares+follow"]["err_mean"]
     assert r["err_mean"] != r["variants"]["hull+units/truth/least_squares"]["err_mean"]
     before = r["keys_only"]
+    # the paper's whole chain (plain projection, not recentred, keys only) differs from the keys-only ATM
+    # on enrolment's C_G
+    assert set(r["paper"]) == {"expr_rel_mean", "expr_rel_p95", "regions"}
+    assert 0.0 < r["paper"]["expr_rel_mean"] < np.inf
+    assert r["paper"]["expr_rel_mean"] != before["expr_rel_mean"]
     assert before["expr_rel_mean"] == r["variants"]["hull+units/truth/least_squares"]["expr_rel_mean"]
     assert set(before) >= {"expr_rel_mean", "expr_rel_p95", "stages", "asymmetric", "au_error", "goal_met"}
     assert before["stages"]["oracle"] == r["stages"]["oracle"]  # only the ATM differs

@@ -139,6 +139,66 @@ def test_gamer_model_caps_modes_and_weighs_the_shape(small_enrolment):
     cap, loc = small_enrolment.enrolment.captures[0], small_enrolment.enrolment.located[0]
     from enroll.gamer import gamer_params
 
-    np.testing.assert_allclose(gamer_params(capped, cap, loc), gamer_params(model, cap, loc)[:3], atol=1e-9)
+    # the plain projection of the capped model is the first parameters of the whole one's
+    np.testing.assert_allclose(gamer_params(capped, cap, loc, 1.0), gamer_params(model, cap, loc, 1.0)[:3],
+                               atol=1e-9)
     with pytest.raises(UsageError):
         cap_modes(model, 0)
+
+
+def _sample(model, C):
+    """The model's own shape (aligned) and texture of parameters C."""
+    return model.shape(C), model.texture(C)
+
+
+def test_appearance_params_weigh_the_shape(small_enrolment):
+    """Emphasis 1 is the plain projection; any emphasis recovers the parameters of a sample the model
+    itself made; and when the texture carries something the model's modes do not tie to the shape, the
+    weighed parameters keep the sample's shape where the plain projection moves it."""
+    from enroll.gamer import SHAPE_EMPHASIS, appearance_params
+
+    gdb = small_enrolment.enrolment.database
+    model = gdb.model
+    cap, loc = small_enrolment.enrolment.captures[1], small_enrolment.enrolment.located[1]
+    aligned, _ = model.align_shape(loc.world)
+    raw = blend_texture(cap, loc.world, loc.landmarks2d, model.ref)
+    tex = model.normalise_texture(raw.astype(np.float32))
+    np.testing.assert_array_equal(appearance_params(model, aligned, tex, 1.0), model.params(aligned, tex))
+    rng = np.random.default_rng(2)
+    C0 = rng.normal(0.0, 1.0, model.n_params) * model.c_std
+    shape, texture = _sample(model, C0)
+    for lam in (1.0, 10.0, SHAPE_EMPHASIS):
+        np.testing.assert_allclose(appearance_params(model, shape, texture, lam), C0,
+                                   atol=1e-6 * np.abs(C0).max())
+    # a texture change in the texture model's own modes, but not the one the sample's shape goes with
+    b_g = model.texture_pca.project(texture) + 2.0 * model.texture_pca.std * rng.choice([-1.0, 1.0],
+                                                                                        model.n_texture)
+    odd = model.texture_pca.reconstruct(b_g).astype(np.float32)
+    drift = {lam: float(np.linalg.norm(model.shape(appearance_params(model, shape, odd, lam)) - shape))
+             for lam in (1.0, SHAPE_EMPHASIS)}
+    assert drift[1.0] > 0.0 and drift[SHAPE_EMPHASIS] < 0.1 * drift[1.0]
+    # batches, and bad emphasis
+    got = appearance_params(model, np.stack([shape, shape]), np.stack([texture, odd]), SHAPE_EMPHASIS)
+    np.testing.assert_allclose(got[1], appearance_params(model, shape, odd, SHAPE_EMPHASIS), atol=1e-12)
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(UsageError):
+            appearance_params(model, shape, texture, bad)
+
+
+def test_recentre_moves_the_parameters_origin_only(small_enrolment):
+    from enroll.gamer import gamer_params, recentre
+
+    enr = small_enrolment.enrolment
+    model = enr.database.model
+    u = np.random.default_rng(5).normal(0.0, 1.0, model.n_params) * model.c_std
+    moved = recentre(model, u)
+    cap, loc = enr.captures[2], enr.located[2]
+    for lam in (1.0, 300.0):
+        np.testing.assert_allclose(gamer_params(moved, cap, loc, lam), gamer_params(model, cap, loc, lam) - u,
+                                   atol=1e-9)
+    C = gamer_params(model, cap, loc)
+    np.testing.assert_allclose(moved.shape(C - u), model.shape(C), atol=1e-12)
+    np.testing.assert_allclose(moved.texture(C - u), model.texture(C), atol=1e-5)
+    assert not np.allclose(moved.shape(C), model.shape(C))  # the test can tell a shift from none
+    with pytest.raises(UsageError):
+        recentre(model, u[:-1])
