@@ -31,6 +31,25 @@ From the tracker expr_rel_mean stays near 2 even for the truth-enrolled model (t
 the same frames' C_G read from the tracked landmarks through the enrolment's texture blend instead of
 the tracker's C: 1.99; ridge ATMs: 1.97 to 2.2), so it is the tracked landmarks' few pixels of error
 that C_G cannot absorb, not the ATM's conditioning.
+Tracking figures: ``reinitialised`` counts frames whose generic re-initialisation replaced the tracked
+fit, ``restarted`` frames fitted from scratch because the frame before was lost (none with lost_prior),
+``cpu_ms_per_frame_*`` the process CPU time of each frame's tracking (the localiser's included).
+
+Why the tracker's settings here (the photo-real heads mapped frontally, PhotoSettings.pose "none", 200
+frames; fraction within GTE_mean 0.1 / GTE_max 0.2, worst GTE_mean, CPU per frame against the first):
+the paper's restart (a lost frame's successor from scratch) -> lost_prior -> lost_prior and
+generic_two_camera:
+studio .975/1.0/.124 -> .985/1.0/.125 -> .97/.98/.169 (CPU x1.16, x0.97); takeo .955/1.0/.137 ->
+.98/.995/.146 -> .97/.985/.148 (x0.80, x1.06); lenna .88/.965/.18 -> .895/.995/.148 -> .91/.985/.18
+(x0.57, x0.67); einstein .705/.905/1.45 -> .77/.90/.233 -> .87/.925/.322 (x1.08, x0.96); breakingbad
+.55/.815/.203 -> .535/.845/.219 -> .72/.97/.196 (x0.95, x1.05). With the paper's restart a turned track
+was fitted from scratch on 29-102 of 200 frames (einstein 102): beyond 45° the near camera scores over
+lost_error even at the true pose. On the heads mapped through the photo's pose (the default), the same
+three: studio .97/1.0/.124 -> .985/1.0/.125 -> .97/.98/.169; takeo .97/.99/.159 -> (not run) ->
+.99/.99/.130; lenna .955/.995/.16 -> (not run) -> .97/1.0/.136; einstein .69/.895/1.90 ->
+.685/.875/.276 -> .79/.86/.28; breakingbad .855/.995/.21 -> .83/.985/.179 -> .92/.995/.156 (CPU per
+frame, mean, of the last against the first: x0.95, x1.04, x0.84, x0.83, x1.11). Left: einstein beyond
+45° in both directions, two-camera fits turned 10-28° past the face whose objective scores as low.
 Prints JSON, asserts nothing.
 """
 
@@ -58,7 +77,9 @@ class EnrolBench:
     photo, pts: the photograph for the photo-real gamer (None: the plain studio gamer only);
     localiser: the facecast.locate backend of the enrolment and of the tracker's re-initialisations;
     truth_enrolment: also track with a model enrolled from the captures' true landmarks;
-    two_camera_deg: the tracker's TrackSettings.two_camera_deg (None: the paper's MOO -> SOO switch)."""
+    two_camera_deg: the tracker's TrackSettings.two_camera_deg (None: the paper's MOO -> SOO switch);
+    lost_prior: TrackSettings.lost_prior (False: the paper's restart, a lost track's next frame fitted from
+    scratch); generic_two_camera: TrackSettings.generic_two_camera (needs two_camera_deg)."""
 
     seed: int = 0
     k: int = 28
@@ -74,6 +95,8 @@ class EnrolBench:
     quiet: bool = False
     truth_enrolment: bool = False
     two_camera_deg: float | None = 90.0
+    lost_prior: bool = True
+    generic_two_camera: bool = True
 
 
 def sweep_pose(pivot: np.ndarray, yaw_deg: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -182,13 +205,19 @@ def run_gamer(cfg: EnrolBench, head, style, keys, am, avatar, cameras, work: Pat
 CHECK_EVERY = 5  # with a localiser, every CHECK_EVERY-th tracked frame is checked against its landmarks
 
 
-def bench_track_settings(landmarks: bool, two_camera_deg: float | None = EnrolBench.two_camera_deg):
+def bench_track_settings(landmarks: bool, two_camera_deg: float | None = EnrolBench.two_camera_deg,
+                         lost_prior: bool = EnrolBench.lost_prior,
+                         generic_two_camera: bool = EnrolBench.generic_two_camera):
     """The tracker's settings: tracked fits on both cameras at every yaw (``two_camera_deg``; None: the
-    paper's MOO -> SOO switch); with a localiser, re-initialisations from its landmarks and a check of the
-    track against them every CHECK_EVERY frames (facecast.fit.tracker.TrackSettings.check_every)."""
+    paper's MOO -> SOO switch); a lost track's result still seeds the next frame's tracked search, beside
+    the re-initialising generic fit (``lost_prior``; False: the next frame from scratch), those generic
+    fits on both cameras where ``generic_two_camera`` (only where the tracked ones are, two_camera_deg);
+    with a localiser, re-initialisations from its landmarks and a check of the track against them every
+    CHECK_EVERY frames (facecast.fit.tracker.TrackSettings.check_every)."""
     from facecast.fit.tracker import TrackSettings
 
-    track = TrackSettings(two_camera_deg=two_camera_deg)
+    track = TrackSettings(two_camera_deg=two_camera_deg, lost_prior=lost_prior,
+                          generic_two_camera=generic_two_camera and two_camera_deg is not None)
     return replace(track, generic_init="landmarks", check_every=CHECK_EVERY) if landmarks else track
 
 
@@ -198,21 +227,25 @@ def track_performance(cfg: EnrolBench, model, perf, centres, cameras, centre,
     from enroll.gamer import gray
     from facecast.fit.fitter import project_result
     from facecast.fit.objective import KernelTables
-    from facecast.fit.tracker import check_due, is_lost, track_frame
+    from facecast.fit.tracker import check_due, next_prior, track_frame
     from facecast.locate.multiview import landmarks_per_camera
     from facecast.progress import Progress
 
     tables = KernelTables.from_model(model)
-    track = bench_track_settings(localiser is not None, cfg.two_camera_deg)
+    track = bench_track_settings(localiser is not None, cfg.two_camera_deg, cfg.lost_prior,
+                                 cfg.generic_two_camera)
     trng = np.random.default_rng([cfg.seed, 903])
-    gm, gx, nme, ms, CG, reinit, prior = [], [], [], [], [], 0, None
+    gm, gx, nme, ms, cpu, CG, reinit, restarted, prior = [], [], [], [], [], [], 0, 0, None
     with Progress(len(perf), "tracking", quiet=cfg.quiet) as bar:
         for i, (cap, view) in enumerate(zip(perf, centres, strict=True)):
+            restarted += int(prior is None and i > 0)  # fitted from scratch: the last frame was lost
             find = None if localiser is None else \
                 (lambda ims=cap.images: landmarks_per_camera(ims, localiser))
+            c0 = time.process_time()
             res = track_frame(model, [gray(i) for i in cap.images], list(cameras), prior, rng=trng,
                               settings=track, tables=tables, depth=True, locate=find,
                               check=find is not None and check_due(track, i))
+            cpu.append((time.process_time() - c0) * 1e3)
             pred = project_result(tables, res, centre)
             a, b = metrics.gte(pred, view.landmarks2d, frontal_norm(view))
             gm.append(float(a))
@@ -221,7 +254,7 @@ def track_performance(cfg: EnrolBench, model, perf, centres, cameras, centre,
             ms.append(res.seconds * 1e3)
             reinit += int(res.reinitialised)
             CG.append(np.asarray(res.C, dtype=np.float64))
-            prior = None if is_lost(res, cameras, track) else res
+            prior = next_prior(res, cameras, track)
             bar.advance()
     gm, gx = np.array(gm), np.array(gx)
     yaws = cfg.yaw_deg * np.sin(2 * np.pi * np.arange(len(perf)) / max(len(perf), 1))
@@ -232,7 +265,10 @@ def track_performance(cfg: EnrolBench, model, perf, centres, cameras, centre,
                "gte_mean_le_0.1_beyond_30deg": float(np.mean(gm[outer] <= 0.1)) if outer.any() else None,
                "gte_mean_median": float(np.median(gm)), "gte_mean_worst": float(np.max(gm)),
                "nme_mean": float(np.mean(nme)), "ms_per_frame_median": float(np.median(ms)),
-               "ms_per_frame_p95": float(np.percentile(ms, 95)), "reinitialised": reinit}
+               "ms_per_frame_p95": float(np.percentile(ms, 95)),
+               "cpu_ms_per_frame_median": float(np.median(cpu)), "cpu_ms_per_frame_mean": float(np.mean(cpu)),
+               "reinitialised": reinit,
+               "restarted": restarted}
     return figures, np.stack(CG)
 
 
@@ -248,8 +284,10 @@ def retarget_figures(cfg: EnrolBench, model, CG_keys, CG, perf, am, avatar, setu
     V_true = np.stack([avatar.vertices(w) for w in w_true])
     V_shown = np.stack([avatar.vertices(w) for w in w_shown])
     err = np.linalg.norm(V_out - V_true, axis=-1) / am.d_eye
-    # For comparison only: C_G of the same frames from their true landmarks (no tracking error).
-    CG_truth = np.stack([gamer_params(model, c, from_truth(c)) for c in perf])
+    # For comparison only: C_G of the same frames from their true landmarks (no tracking error), by the
+    # plain projection (AAM.params): the keys' C_G were read from fitted landmarks, whose offset from the
+    # truth a shape-weighed projection would read as expression (takeo 1.35 plain, 253 at emphasis 300).
+    CG_truth = np.stack([gamer_params(model, c, from_truth(c), shape_emphasis=1.0) for c in perf])
     V_truth = am.vertex_map.vertices(atm.apply(CG_truth))
     V_keys = am.vertex_map.vertices(atm.apply(np.asarray(CG_keys, dtype=np.float64)))
     return {"avatar": cfg.avatar,
@@ -298,7 +336,8 @@ def run_enrol(cfg: EnrolBench, photo_gamer=None) -> dict:
         gamers = {"photo": photo_gamer, **gamers}
     out: dict = {"seed": cfg.seed, "k": cfg.k, "hdb_frames": cfg.hdb_frames, "frames": cfg.frames,
                  "budget_warps": cfg.budget_warps, "localiser": cfg.localiser,
-                 "two_camera_deg": cfg.two_camera_deg,
+                 "two_camera_deg": cfg.two_camera_deg, "lost_prior": cfg.lost_prior,
+                 "generic_two_camera": cfg.generic_two_camera,
                  "photo": None if cfg.photo is None else str(Path(cfg.photo).name)}
     with tempfile.TemporaryDirectory(prefix="facecast-bench-enrol-") as tmp:
         for name, head in gamers.items():
@@ -340,6 +379,12 @@ def enrol(parser: argparse.ArgumentParser):
     parser.add_argument("--paper-switch", action="store_true",
                         help="track with the paper's MOO -> SOO switch (one camera past half the rig's "
                              "angle) instead of both cameras at every yaw")
+    parser.add_argument("--restart-from-scratch", action="store_true",
+                        help="the paper's restart: a lost track's next frame is fitted from scratch alone "
+                             "(default: the lost result also seeds a tracked search beside that fit)")
+    parser.add_argument("--generic-switch", action="store_true",
+                        help="the tracker's re-initialising generic fits take the paper's MOO -> SOO switch "
+                             "(default: they stay on both cameras; always with --paper-switch)")
 
     def run(args) -> int:
         if args.pts is not None and args.photo is None:
@@ -348,7 +393,9 @@ def enrol(parser: argparse.ArgumentParser):
                          yaw_deg=args.yaw, budget_warps=args.budget, avatar=args.avatar, photo=args.photo,
                          pts=args.pts, localiser=args.localiser, cache=args.cache, quiet=args.quiet,
                          truth_enrolment=args.truth_enrolment,
-                         two_camera_deg=None if args.paper_switch else EnrolBench.two_camera_deg)
+                         two_camera_deg=None if args.paper_switch else EnrolBench.two_camera_deg,
+                         lost_prior=not args.restart_from_scratch,
+                         generic_two_camera=not (args.generic_switch or args.paper_switch))
         emit(run_enrol(cfg), args.json)
         return 0
 

@@ -10,6 +10,7 @@ import pytest
 
 from bench.enrol import EnrolBench, performance, run_gamer
 from enroll.enrolment import stereo_cameras
+from facecast.errors import UsageError
 
 
 def test_the_sweep_turns_the_head_both_ways(small_enrolment):
@@ -47,6 +48,7 @@ def test_the_chain_from_captures_gives_sound_figures(small_enrolment, tmp_path):
     assert 0 < e["shape_depth_err_mm_mean"] < 15 < e["face_relief_mm"]
     t = out["tracking"]
     assert t["frames"] == 6 and 0 <= t["gte_mean_le_0.1"] <= 1 and t["reinitialised"] >= 0
+    assert 0 <= t["restarted"] <= 5 and t["cpu_ms_per_frame_median"] > 0
     assert t["gte_mean_median"] < 0.2
     r = out["retarget"]
     assert np.isfinite(r["expr_rel_mean"]) and 0 < r["retarget_err_mean"] < 0.2
@@ -60,7 +62,6 @@ def test_the_chain_from_captures_gives_sound_figures(small_enrolment, tmp_path):
 @pytest.mark.parametrize("bad", [{"frames": 0}, {"avatar": "dragon"}])
 def test_bad_settings_are_refused(bad):
     from bench.enrol import run_enrol
-    from facecast.errors import UsageError
 
     with pytest.raises(UsageError):
         run_enrol(EnrolBench(**bad))
@@ -74,7 +75,19 @@ def test_the_bench_tracks_on_both_cameras_unless_asked_for_the_papers_switch():
     assert bench_track_settings(True).two_camera_deg == 90.0
     assert bench_track_settings(True, None).two_camera_deg is None
     assert bench_track_settings(False).generic_init == "coarse"
+    assert bench_track_settings(True).lost_prior
+    assert not bench_track_settings(True, lost_prior=False).lost_prior
+    assert bench_track_settings(True).generic_two_camera == EnrolBench.generic_two_camera
+    assert bench_track_settings(True, generic_two_camera=True).generic_two_camera
     parser = argparse.ArgumentParser()
-    enrol(parser)
+    run = enrol(parser)
     assert parser.parse_args(["--paper-switch"]).paper_switch
     assert not parser.parse_args([]).paper_switch
+    assert parser.parse_args(["--restart-from-scratch"]).restart_from_scratch
+    assert parser.parse_args(["--generic-switch"]).generic_switch
+    with pytest.raises(UsageError, match="--pts goes with --photo"):
+        run(parser.parse_args(["--pts", "x.pts"]))
+    # the paper's tracker stays reachable: its settings are TrackSettings' defaults
+    paper = bench_track_settings(True, None, lost_prior=False, generic_two_camera=False)
+    assert (paper.two_camera_deg, paper.lost_prior, paper.generic_two_camera) == (None, False, False)
+    assert not bench_track_settings(True, None).generic_two_camera  # the paper's switch for every fit

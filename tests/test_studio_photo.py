@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from facecast import cli
-from facecast.errors import DataError
+from facecast.errors import DataError, UsageError
 from facecast.geometry import Camera
 from facecast.pts import write_pts
 from facecast.studio.datasets import (
@@ -156,6 +156,17 @@ def test_gamer_folder_round_trip(gamer, photo, tmp_path):
     assert h.identity == gamer.identity and h.name == "photo-test" and back.settings == FAST
     np.testing.assert_allclose(back.points, points, atol=1e-4)
     assert np.array_equal(back.image, image)
+    # a folder from before the pose was estimated was mapped frontally, and says so when loaded
+    import json
+
+    meta_path = tmp_path / "g" / "gamer.json"
+    meta = json.loads(meta_path.read_text())
+    for key in ("pose", "mirror"):
+        del meta["settings"][key]
+    meta_path.write_text(json.dumps(meta))
+    assert load_gamer(tmp_path / "g").settings.pose == "none"
+    with pytest.raises(UsageError, match="pose must be one of"):
+        PhotoSettings(pose="sideways")
     (tmp_path / "g" / "head.npz").unlink()
     with pytest.raises(DataError, match="head.npz"):
         load_gamer(tmp_path / "g")
@@ -296,3 +307,50 @@ def test_clip_and_sheet_commands_render_a_gamer_folder(gamer_dir, tmp_path, caps
     for c in range(n_cols):
         tile = sheet[35:34 + cell, 110 + c * cell + 1:110 + (c + 1) * cell]
         assert tile.reshape(-1, 3).std(axis=0).max() > 10
+
+
+@pytest.fixture(scope="module")
+def turned_photo():
+    """A 320 px render of the SOURCE head turned 35° to the camera's right (yaw of the world frame),
+    with its (68, 2) points, and the same head's frontal render (image, points)."""
+    src = make_head(SOURCE)
+    cam, R0, t0 = _frontal_camera(src, 320)
+    pivot = head_pivot(src.landmarks(np.zeros(src.n_aus)))
+    out = []
+    for yaw in (np.radians(35.0), 0.0):
+        R, t = pose_about_pivot(pivot, 0.0, yaw, 0.0)
+        view = render_view(src, np.zeros(src.n_aus), R, t, cam, Scene(), np.random.default_rng(4))
+        out.append((view.image, np.asarray(view.landmarks2d, dtype=np.float64)))
+    return out
+
+
+def test_the_photographed_heads_turn_is_found(turned_photo):
+    from facecast.studio.photo import fit_identity, photo_pose
+
+    (image, points), (front, front_points) = turned_photo
+    yaws = []
+    for img, pts in ((image, points), (front, front_points)):
+        _, head = fit_identity(pts, FAST, image_shape=img.shape)
+        yaws.append(photo_pose(head.landmarks(np.zeros(head.n_aus)), pts, img.shape).yaw_deg)
+    assert abs(yaws[1]) < 4.0, yaws
+    assert 28.0 < abs(yaws[0]) < 42.0, yaws
+    # the pose maps the head's own landmarks onto the photo's within a few pixels (the eyes, nose, lips)
+    _, head = fit_identity(points, FAST, image_shape=image.shape)
+    lm = head.landmarks(np.zeros(head.n_aus))
+    err = np.linalg.norm(photo_pose(lm, points, image.shape).project(lm) - points, axis=1)
+    assert np.median(err[17:60]) < 4.0, np.median(err[17:60])
+
+
+def test_a_turned_photo_gives_a_truer_frontal_face_through_its_pose(turned_photo):
+    (image, points), (front, front_points) = turned_photo
+    mask = np.zeros(front.shape[:2], np.uint8)
+    cv2.fillConvexPoly(mask, cv2.convexHull(np.rint(front_points[17:68]).astype(np.int32)), 1)
+    inner = mask.astype(bool)
+    diffs = {}
+    for pose in (False, True):
+        head = make_photo_head(image, points, replace(FAST, pose="yaw" if pose else "none"))
+        cam, R, t = _frontal_camera(head, 320)
+        view = render_view(head, np.zeros(head.n_aus), R, t, cam, Scene(), np.random.default_rng(4))
+        # the inner face of the photo-real head against the photographed head's own, seen frontally
+        diffs[pose] = float(np.mean(np.abs(view.image.astype(float) - front.astype(float))[inner]))
+    assert diffs[True] < 0.9 * diffs[False], diffs

@@ -3,6 +3,8 @@ track is judged lost (track_error): on the camera the face turns to, as a switch
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -95,3 +97,35 @@ def test_two_camera_deg_keeps_both_cameras_past_the_switch(small_enrolment):
         TrackSettings(two_camera_deg=-1.0)
     with pytest.raises(UsageError, match="two_camera_deg"):
         TrackSettings(two_camera_deg=float("nan"))
+
+
+def test_a_lost_result_seeds_the_next_frame_only_with_lost_prior():
+    from facecast.fit.tracker import next_prior
+
+    cams = _stereo()
+    lost = _result(5.0, [1.0, 1.1], (0, 1))
+    fine = _result(5.0, [0.5, 0.6], (0, 1))
+    assert next_prior(lost, cams, TrackSettings()) is None  # the paper: the next frame starts from scratch
+    assert next_prior(fine, cams, TrackSettings()) is fine
+    keep = TrackSettings(lost_prior=True)
+    assert next_prior(lost, cams, keep) is lost
+    broken = replace(lost, P=np.full(6, np.nan))
+    assert next_prior(broken, cams, keep) is None  # nothing to search around
+
+
+def test_generic_two_camera_keeps_the_restarts_on_both_cameras(small_enrolment):
+    from facecast.fit.objective import KernelTables
+
+    model = small_enrolment.profile.gamer_model
+    tables = KernelTables.from_model(model)
+    images, cams, truth = _turned_frame(small_enrolment, 45.0, 4)
+    runs = {}
+    for both in (False, True):
+        settings = TrackSettings(generic_budget=600, two_camera_deg=90.0, generic_two_camera=both,
+                                 generic_init="landmarks")
+        runs[both] = track_frame(model, images, cams, None, rng=np.random.default_rng(2), settings=settings,
+                                 tables=tables, depth=True, locate=lambda: list(truth))
+    assert len(runs[False].cameras_used) == 1  # the paper's switch: the near camera alone
+    assert runs[True].cameras_used == (0, 1)
+    with pytest.raises(UsageError, match="generic_two_camera"):
+        TrackSettings(generic_two_camera=True)

@@ -68,7 +68,21 @@ class TrackSettings:
     0.037 -> 0.010 and 0.029 -> 0.011, no re-initialisation instead of 8 and 7 in 40 frames (seed 2,
     ±40°: 2.71 -> 2.30, 10 -> 0), at about 3.6 times the tracked fit's CPU time (3000 more warps). What
     is left is the objective's: polished from the truth itself, a fit moves to a lower objective and a
-    worse expression (0.22 -> 0.37)."""
+    worse expression (0.22 -> 0.37).
+    lost_prior: a lost result still seeds the next frame (:func:`next_prior`): its tracked search runs
+    and competes with the re-initialising generic fit, the lower judged error kept; False (the default,
+    the paper's): the next frame is fitted from scratch. Why: on photo-real gamers (bench enrol, 200
+    frames sweeping yaw ±60°) the judged error of a turned face stays over ``lost_error`` even at the
+    true pose (the near camera scores 0.8-0.9 beyond 45°, good fits and bad alike), so a track that is
+    "lost" there restarts from scratch frame after frame (einstein: 102 of 200 frames) and never gets
+    to follow the face; kept as a prior it does. Raising ``lost_error`` with the yaw instead (0.007 per
+    degree past θ_th) stopped those restarts but also the ones that recover a drifting track: within
+    GTE_mean 0.1 the studio gamer went 0.975 -> 0.84, lenna 0.88 -> 0.725.
+    generic_two_camera: the re-initialising generic fits also stay multi-objective on every camera for
+    their whole budget (needs ``two_camera_deg``, by which they are judged); False (the default): the
+    paper's switch. Why: a switched generic fit of a turned face carries the near camera alone and leaves
+    the far one 7-12 px off (einstein and breakingbad beyond 45°), where a fit from the true landmarks
+    holds both within 4 px. See bench enrol's figures in its module for both settings."""
 
     budget_warps: int = 400
     pop_size: int = 20
@@ -85,6 +99,8 @@ class TrackSettings:
     check_tol: float = 0.1
     two_camera_deg: float | None = None
     refine_iter: int = 0
+    generic_two_camera: bool = False
+    lost_prior: bool = False
 
     def __post_init__(self) -> None:
         if self.check_every < 0 or not self.check_tol > 0:
@@ -95,6 +111,9 @@ class TrackSettings:
             raise UsageError(f"two_camera_deg must be None or an angle >= 0 in degrees, got {deg!r}")
         if int(self.refine_iter) < 0:
             raise UsageError(f"refine_iter must be >= 0 (0: no local polish), got {self.refine_iter}")
+        if self.generic_two_camera and deg is None:
+            raise UsageError("generic_two_camera needs two_camera_deg (it says how a turned two-camera fit "
+                             "is judged)")
 
 
 def check_due(settings: TrackSettings, frame: int) -> bool:
@@ -149,9 +168,18 @@ def judged_error(result: FitResult, cameras: Sequence[Camera], settings: TrackSe
 
 def is_lost(result: FitResult, cameras: Sequence[Camera], settings: TrackSettings) -> bool:
     """Whether a tracked result counts as lost (its :func:`judged_error` above ``settings.lost_error``, or
-    not finite): the next frame then starts from scratch."""
+    not finite): the next frame then starts from scratch (see :func:`next_prior`)."""
     err = judged_error(result, cameras, settings)
     return not np.isfinite(err) or err > settings.lost_error
+
+
+def next_prior(result: FitResult, cameras: Sequence[Camera], settings: TrackSettings) -> FitResult | None:
+    """The prior the next frame's :func:`track_frame` starts from: ``result``, or None where it is lost
+    (:func:`is_lost`; the next frame is then fitted from scratch), unless ``settings.lost_prior`` keeps
+    a lost result as the prior of a tracked search that competes with the re-initialising generic fit."""
+    if settings.lost_prior and np.all(np.isfinite(result.x)):
+        return result
+    return None if is_lost(result, cameras, settings) else result
 
 
 def track_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], prior: FitResult | None, *,
@@ -178,7 +206,8 @@ def track_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], 
         return located[0]
 
     def generic_fit(init: str = settings.generic_init) -> FitResult:
-        fit = FitSettings(mode=mode, budget_warps=settings.generic_budget, depth=depth, init=init)
+        fit = FitSettings(mode=mode, budget_warps=settings.generic_budget, depth=depth, init=init,
+                          switch_after=NEVER if settings.generic_two_camera else None)
         if init != "landmarks":
             return fit_frame(model, images, cameras, rng=rng, settings=fit, tables=tables)
         return fit_frame(model, images, cameras, rng=rng, settings=fit, tables=tables, landmarks=found())
