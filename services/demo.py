@@ -29,10 +29,44 @@ SESSION = "demo"
 TILE = (640, 480)  # the avatar's size: the height of the two camera rows beside it
 
 
+def child_environment(environ=None) -> dict[str, str]:
+    """The environment of the demo's processes: this one's, with OpenBLAS on one thread unless
+    it is set (as `make demo` and the compose file set it). The fits and the drawing gain nothing
+    from BLAS threads, whose spinning takes the cores the other processes need: a tracked fit
+    measured 87-160 ms of CPU with them against 11-12 ms without, under load."""
+    env = dict(os.environ if environ is None else environ)
+    env.setdefault("OPENBLAS_NUM_THREADS", "1")
+    return env
+
+
 def _facecast(*args: str, log: Path) -> subprocess.Popen:
     out = log.open("w")
     return subprocess.Popen([sys.executable, "-m", "facecast.cli", *args], stdout=out,
-                            stderr=subprocess.STDOUT, text=True)
+                            stderr=subprocess.STDOUT, text=True, env=child_environment())
+
+
+class LineCount:
+    """Counts the complete lines of a file that another process appends to, reading only what
+    was added since the last call. The progress bar used to re-read and parse the whole log every
+    quarter second: 3.3 MB and about 0.1 s of CPU per look by the end of a 10 s run, up to 40 % of
+    one of the cores the analyzer and the renderer share (0.2 ms now)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.offset = 0
+        self.lines = 0
+
+    def __call__(self) -> int:
+        try:
+            with self.path.open("rb") as f:
+                f.seek(self.offset)
+                added = f.read()
+        except FileNotFoundError:
+            return self.lines
+        end = added.rfind(b"\n") + 1  # a line still being written waits for its end
+        self.lines += added.count(b"\n", 0, end)
+        self.offset += end
+        return self.lines
 
 
 def _read_jsonl(path: Path) -> list[dict]:
@@ -239,16 +273,24 @@ def _percentiles(name: str, values_ms: list[float]) -> dict:
     return percentiles(name, values_ms, (50, 99))
 
 
-def latency_figures(drawn: list[dict]) -> dict:
+def latency_figures(drawn: list[dict], captured: dict[int, float] | None = None) -> dict:
     """The latency figures of the renderer's frame log (times in s, figures in ms), per frame at
     its first draw: capture -> drawn (``latency_ms``), capture -> arrival at the renderer (the fit,
     publishing and the network: ``transit_ms``) and arrival -> drawn (the renderer's share:
     ``arrival_to_drawn_ms``), that share split at the start of the drawing pass
     (``arrival_to_pass_ms``: waiting for the loop and the playout delay; ``pass_ms``: drawing); the
-    median playout delay over every draw, and draws per frame."""
+    median playout delay over every draw, and draws per frame.
+
+    captured: seq -> the capture time of that frame (the analyzer's log). A line of the frame log
+    carries the capture time of the newest frame in the renderer's buffer when it was drawn, which
+    is a later frame than its ``seq`` when that one arrived before the drawing reached ``seq``
+    (a playout delay longer than a frame interval); the frame's own time is used where known."""
+    captured = {} if captured is None else captured
     first: dict[int, dict] = {}
     for d in drawn:
-        first.setdefault(int(d["seq"]), d)
+        seq = int(d["seq"])
+        if seq not in first:
+            first[seq] = {**d, "capture_time": captured.get(seq, d["capture_time"])}
     lat = [1000.0 * (d["drawn_at"] - d["capture_time"]) for d in first.values()]
     arrived = [d for d in first.values() if d.get("arrived_at") is not None]
     transit = [1000.0 * (d["arrived_at"] - d["capture_time"]) for d in arrived]
@@ -312,10 +354,10 @@ def demo(parser: argparse.ArgumentParser):
                                                      args.seed, args.gamer, args.budget),
                                  log=work / "analyzer.log")
             procs.append(analyzer)
+            sent = LineCount(work / "analyzer" / "analyzer.jsonl")
             with Progress(n_frames, "streaming", quiet=args.quiet) as bar:
                 while analyzer.poll() is None:
-                    done = len(_read_jsonl(work / "analyzer" / "analyzer.jsonl"))
-                    bar.advance(done - bar.done)
+                    bar.advance(min(sent(), n_frames) - bar.done)
                     # an exit 0 is the renderer's idle exit once the player left, while the
                     # analyzer may still be writing its recording
                     if renderer.poll() not in (None, 0):
@@ -342,8 +384,10 @@ def demo(parser: argparse.ArgumentParser):
         summary = {
             "frames": a_stats["frames"], "fps": a_stats["fps"],
             "camera_dropped": a_stats.get("camera_dropped"),
+            "withheld": a_stats.get("withheld"), "skipped": a_stats.get("skipped"),
+            "reinitialised": a_stats.get("reinitialised"),
             "bytes_per_frame": a_stats["bytes_per_frame"],
-            **latency_figures(drawn),
+            **latency_figures(drawn, {int(e["seq"]): float(e["capture_time"]) for e in analyzed}),
             "retarget_err_mean": retarget_error(cache, analyzed, args.avatar),
             **retarget_fidelity(cache, analyzed, args.avatar, args.fps),
             "fit_ms_median": a_stats["fit_ms_median"],

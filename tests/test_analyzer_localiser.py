@@ -144,3 +144,47 @@ def test_the_budget_setting_reaches_the_tracker(small_enrolment, frames):
     prior = smaller.step(capture, None)
     assert smaller.step(capture, prior).warps <= 40 + track.pop_size
     assert main(["analyzer", "--player", "p1", "--synthetic", "--budget", "0"]) != 0
+
+
+def test_warming_up_leaves_the_streams_fits_as_they_were(small_enrolment, frames):
+    """A service warmed up on a frame fits the stream exactly as one that never was: the warm-up
+    draws from its own generator and is not counted (the localiser checks keep their rhythm)."""
+    captures = _captures(frames)
+    results = []
+    for warm in (False, True):
+        service = _service(small_enrolment, frames, CountingLocaliser(frames), lost_error=10.0)
+        if warm:
+            assert service.warm(captures[2]) > 0.0
+        prior, fitted = None, []
+        for capture in captures:
+            prior = service.step(capture, prior)
+            fitted.append(np.concatenate([prior.C, prior.P]))
+        results.append((np.array(fitted), service.frames_tracked))
+    assert np.array_equal(results[0][0], results[1][0]) and results[0][1] == results[1][1] == 3
+
+
+def test_the_service_through_the_loop_publishes_no_late_restart(small_enrolment, frames):
+    """Real fits on a camera clock passed in: the first frame's fit from scratch is charged 0.7 s,
+    a tracked one 20 ms. The first frame is not published; the first Frame on the bus is the newer
+    frame fitted from it, stamped with that frame's time."""
+    from protocol.codec import decode_frame
+
+    service = _service(small_enrolment, frames, CountingLocaliser(frames), lost_error=10.0)
+    clock = [0.0]
+    captures = [Capture(images=tuple(frames[min(i // 10, 2)].images), capture_time=i / 25.0,
+                        index=i) for i in range(0, 60, 20)]
+
+    def live():  # a live camera: the newest frame at the time it is asked for, never an old one
+        for c in captures:
+            clock[0] = max(clock[0], c.capture_time)
+            yield c
+
+    def step(capture, prior):
+        result = service.step(capture, prior)
+        clock[0] += 0.7 if prior is None else 0.02
+        return result
+
+    stats = run_loop(live(), step, service.send, restart_max_age=0.1, clock=lambda: clock[0])
+    assert stats.withheld == 1 and stats.frames == 2 == len(service.bus.puts)
+    stamps = [decode_frame(payload, service.ranges).capture_time for _, payload in service.bus.puts]
+    assert stamps == [0.8, 1.6]

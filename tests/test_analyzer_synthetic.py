@@ -100,3 +100,13 @@ def test_a_stopped_prerender_returns_false_and_the_rest_renders_on_demand():
     assert not source.prerender(stop, progress=lambda i: stop.set() if i == 1 else None)
     assert not source.prerendered
     assert [c.index for c in source] == [0, 1, 2, 3]
+
+
+def test_the_first_prerendered_frame_is_there_only_after_prerendering_and_takes_nothing():
+    source = _source(3, loop=False)
+    assert source.first_prerendered() is None
+    assert source.prerender()
+    first = source.first_prerendered()
+    played = list(source)
+    assert first.index == 0 and len(played) == 3 and source.dropped == 0
+    assert all(np.array_equal(u, v) for u, v in zip(first.images, played[0].images, strict=True))

@@ -35,6 +35,11 @@ def test_gamer_folder_goes_to_the_analyzer(tmp_path):
     assert "--gamer" not in plain and "--budget" not in plain
     budget = demo.analyzer_arguments("tcp/127.0.0.1:1", tmp_path, tmp_path, 10, 25.0, 3, budget=300)
     assert parser.parse_args(budget[1:]).budget == 300
+    from services.analyzer.main import tracker_settings
+
+    assert tracker_settings(parser.parse_args(budget[1:])).restart_max_age == 0.1
+    late = tracker_settings(parser.parse_args(plain[1:] + ["--publish-restarts"]))
+    assert late.restart_max_age is None and late.budget_warps is None
 
 
 def test_a_missing_gamer_folder_is_refused_before_anything_starts(tmp_path):
@@ -115,3 +120,38 @@ def test_the_demos_avatar_images_are_the_renderers(tmp_path):
     for d, rgb in zip(drawn, again, strict=True):
         assert rgb.shape == (120, 160, 3) and np.array_equal(rgb, d.rgb)
     assert not np.array_equal(again[0], again[2])
+
+
+def test_latency_is_taken_from_each_frames_own_capture_time():
+    """A frame-log line carries the capture time of the newest frame in the renderer's buffer; when
+    frame 1 was first drawn, frame 2 had already arrived, so its line has frame 2's time. The
+    latency of frame 1 is from its own capture (the analyzer's log), 40 ms longer."""
+    drawn = [
+        {"seq": 0, "capture_time": 10.00, "arrived_at": 10.02, "drawn_at": 10.03, "delay": 0.06},
+        {"seq": 1, "capture_time": 10.08, "arrived_at": 10.06, "drawn_at": 10.09, "delay": 0.06},
+        {"seq": 2, "capture_time": 10.08, "arrived_at": 10.10, "drawn_at": 10.13, "delay": 0.06},
+    ]
+    captured = {0: 10.00, 1: 10.04, 2: 10.08}
+    logged, own = demo.latency_figures(drawn), demo.latency_figures(drawn, captured)
+    assert logged["latency_ms_p99"] == pytest.approx(49.6)
+    assert own["latency_ms_p99"] == pytest.approx(50.0) and own["latency_ms_p50"] == pytest.approx(50.0)
+    assert logged["latency_ms_p50"] == pytest.approx(30.0)
+    assert own["transit_ms_p50"] == pytest.approx(20.0) and logged["transit_ms_p50"] == pytest.approx(20.0)
+    assert demo.latency_figures(drawn, {})["latency_ms_p50"] == logged["latency_ms_p50"]
+
+
+def test_the_progress_count_reads_only_complete_new_lines(tmp_path):
+    path = tmp_path / "log.jsonl"
+    count = demo.LineCount(path)
+    assert count() == 0  # not written yet
+    path.write_bytes(b'{"seq": 0}\n{"seq": 1}\n{"se')
+    assert count() == 2
+    with path.open("ab") as f:
+        f.write(b'q": 2}\n')
+    assert count() == 3 and count.offset == path.stat().st_size
+    assert count() == 3
+
+
+def test_the_demos_processes_run_blas_on_one_thread_unless_told_otherwise():
+    assert demo.child_environment({"PATH": "/bin"}) == {"PATH": "/bin", "OPENBLAS_NUM_THREADS": "1"}
+    assert demo.child_environment({"OPENBLAS_NUM_THREADS": "2"})["OPENBLAS_NUM_THREADS"] == "2"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -122,6 +123,13 @@ def analyzer(parser):
     parser.add_argument("--budget", type=int, default=None, metavar="WARPS",
                         help="warps per tracked frame (default: the tracker's, 400; fewer fit "
                              "sooner and less accurately)")
+    parser.add_argument("--publish-restarts", action="store_true",
+                        help="publish the result of every fit from scratch (first frame, lost "
+                             "track), late as it is (default: one whose frame is over 100 ms old "
+                             "when it ends seeds the tracked fit of the newest frame instead)")
+    parser.add_argument("--no-warm", action="store_true",
+                        help="do not fit one frame before streaming (the stream's first fit then "
+                             "also loads the fitting kernels and the localiser)")
     parser.add_argument("--localiser", default=None, metavar="NAME|none",
                         help="re-start a lost track from this real-face localiser's landmarks (auto, dlib, "
                              f"mediapipe, ...) or none: the coarse start (default {DEFAULT_LOCALISER} "
@@ -131,10 +139,10 @@ def analyzer(parser):
         from enroll.profile import default_profiles_dir, load_profile
         from protocol.keys import validate_id
         from protocol.limits import ProtocolError
-        from services.connect import StopSignals, open_session_waiting
+        from services.connect import Interrupted, StopSignals, open_session_waiting
         from services.zenoh_bus import ZenohBus, zenoh_config
 
-        from .service import AnalyzerService, TrackerSettings
+        from .service import AnalyzerService
 
         try:
             validate_id(args.player, "player")
@@ -163,9 +171,9 @@ def analyzer(parser):
         recorder = Recorder(args.record, args.fps, after=args.record_after) if args.record else None
         try:
             with source, contextlib.closing(ZenohBus(session, owns_session=True)) as bus:
+                tracker = tracker_settings(args)
                 service = AnalyzerService(bus, args.session, args.player, profile, cameras, rng,
-                                          settings=TrackerSettings(budget_warps=args.budget),
-                                          localiser=localiser)
+                                          settings=tracker, localiser=localiser)
                 print(f"analyzer: player {args.player!r} in session {args.session!r}, "
                       f"{len(cameras)} cameras, {service.model.n_params} appearance parameters, "
                       f"{len(encode_size(service))} bytes per frame", flush=True)
@@ -175,8 +183,15 @@ def analyzer(parser):
                     print(f"analyzer: rendering the synthetic gamer's {n} frames before streaming",
                           flush=True)
                     prerender(stop)
+                first = getattr(source, "first_prerendered", lambda: None)()
+                if first is not None and not args.no_warm:
+                    with contextlib.suppress(Interrupted):  # a stop: the loop ends at once
+                        took = signals.wrap(service.warm)(first)
+                        print(f"analyzer: warmed up on one frame ({took * 1000:.0f} ms)",
+                              flush=True)
                 stats = run_loop(source, signals.wrap(service.step), service.send, stop=stop,
-                                 max_frames=args.frames, on_frame=recorder)
+                                 max_frames=args.frames, on_frame=recorder,
+                                 restart_max_age=tracker.restart_max_age)
                 summary = {"frames": stats.frames, "fps": stats.fps,
                            "fit_ms_median": stats.fit_ms_median,
                            **percentiles("fit_ms", stats.fit_ms),
@@ -184,6 +199,9 @@ def analyzer(parser):
                            **percentiles("camera_wait_ms", stats.camera_wait_ms),
                            **percentiles("send_ms", stats.send_ms),
                            "camera_dropped": int(getattr(source, "dropped", 0)),
+                           "withheld": stats.withheld,
+                           "withheld_age_ms": [round(a, 1) for a in stats.withheld_age_ms],
+                           "skipped": stats.skipped,
                            "modes": stats.modes,
                            "reinitialised": stats.reinitialised,
                            "localiser": getattr(localiser, "name", "none"),
@@ -201,6 +219,14 @@ def analyzer(parser):
         return 0
 
     return run
+
+
+def tracker_settings(args):
+    """The service's TrackerSettings from the command line (``--budget``, ``--publish-restarts``)."""
+    from .service import TrackerSettings
+
+    tracker = TrackerSettings(budget_warps=args.budget)
+    return replace(tracker, restart_max_age=None) if args.publish_restarts else tracker
 
 
 def analyzer_localiser(name: str | None):

@@ -40,12 +40,17 @@ class TrackerSettings:
     at some cost in accuracy: on the demo's synthetic gamer (4 performances of 250 frames, 3 fit
     seeds each), 300 warps took about a quarter less CPU time per fit, with a retargeting error
     about 6 % higher and more frames fitted again from scratch (4 against 1 in 1000); a larger
-    population for the same warps (30 or 40) was worse still."""
+    population for the same warps (30 or 40) was worse still.
+
+    restart_max_age: a result fitted from scratch (the first frame, a re-initialisation) whose
+    frame is older than this (s) when its fit ends is not published; it seeds the tracked fit of
+    the newest frame, which is (:func:`services.analyzer.loop.run_loop`; None: publish it, late)."""
 
     lost_error: float = 0.75
     mode: str = "moaam"
     depth: bool = True
     budget_warps: int | None = None
+    restart_max_age: float | None = 0.1
 
 
 class AnalyzerService:
@@ -105,6 +110,20 @@ class AnalyzerService:
         return track_frame(self.model, gray, self.cameras, prior, rng=self.rng,
                            settings=self.track_settings, mode=self.settings.mode, tables=self.tables,
                            depth=self.settings.depth, locate=locate, check=check)
+
+    def warm(self, capture: Capture) -> float:
+        """Fit ``capture`` from scratch once and forget the result; returns its seconds (wall).
+
+        A process's first fit also loads the compiled fitting kernels and the localiser's model
+        (about 0.3 s of CPU on top of the fit's 0.2 s); done before streaming, the stream's first
+        fit does not wait for that. The fit draws from its own generator and is not counted, so
+        the stream's fits are those of a service that was never warmed."""
+        rng, tracked = self.rng, self.frames_tracked
+        self.rng = np.random.default_rng(0)
+        try:
+            return float(self.step(capture, None).seconds)
+        finally:
+            self.rng, self.frames_tracked = rng, tracked
 
     def frame(self, seq: int, capture: Capture, result) -> Frame:
         from facecast.fit.tracker import is_lost

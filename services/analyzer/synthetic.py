@@ -144,6 +144,11 @@ class SyntheticGamerSource:
                 progress(len(self._rendered) - 1)
         return True
 
+    def first_prerendered(self) -> Capture | None:
+        """The prerendered first frame of the script (None before ``prerender``), for a consumer
+        to warm up on before streaming; reading it takes nothing from the stream."""
+        return self._rendered[0] if self._rendered else None
+
     def script_frame(self, i: int) -> int:
         """The script frame performed at capture ``i``: i itself, or ping-pong when looping."""
         n = self.script.n_frames

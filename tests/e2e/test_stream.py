@@ -120,6 +120,8 @@ def test_synthetic_gamer_streams_to_a_renderer(tmp_path, router_endpoint, small_
     stamps = np.array([e["capture_time"] for e in entries])
     assert np.all(np.diff(index) >= 1)
     np.testing.assert_allclose(stamps - stamps[0], (index - index[0]) / 10.0, atol=1e-6)
-    assert summary["camera_dropped"] == index[-1] + 1 - len(index)
+    # a frame the analyzer read and did not publish is counted: a fit from scratch that ended long
+    # after its frame was taken (withheld), and a frame taken meanwhile that it skipped
+    assert summary["camera_dropped"] + summary["withheld"] + summary["skipped"] == index[-1] + 1 - len(index)
     # what was drawn carries those stamps (to the wire's precision)
     assert all(np.min(np.abs(stamps - d["capture_time"])) < 1e-3 for d in drawn)
