@@ -137,6 +137,99 @@ def run_grid(avatar_names: list[str], n_players: int = 64, tile: tuple[int, int]
                     "head-pixel error: levels of 255 against a full-detail single render"}
 
 
+def run_service(n_players: int = 64, tile: tuple[int, int] = (160, 120), n_ticks: int = 60,
+                groups: tuple[int, ...] = (1, 4, 16), rate: float = 25.0, seed: int = 0,
+                avatar_name: str = "cartoon") -> dict:
+    """The renderer service itself (playout, retargeting, the grid drawer) under a fixed load, on
+    a simulated clock so that runs compare: ``n_players`` players' frames at ``rate`` Hz for
+    ``n_ticks`` frames each, each tick's frames arriving in ``groups`` bunches (1: all together,
+    as one publisher sends them; more: spread as independent players would), the loop stepping
+    at arrivals and at ``next_wake`` as `facecast renderer`'s does. Per grouping: CPU ms per drawn
+    player frame, the whole process (the software rasteriser's threads included) and the main
+    thread, with the steps and passes it took. The first ticks (at least 6: until each player's
+    frame interval is known) warm up and are not counted."""
+    from bench.stream import N_APPEARANCE, bench_profile, studio_avatar
+    from protocol.codec import encode_frame, encode_profile
+    from protocol.keys import frame_key, online_key, profile_key
+    from protocol.messages import Frame
+    from services.bus import Message
+    from services.memory_bus import InMemoryBus, InMemoryNetwork
+    from services.renderer.grid import GridDrawer
+    from services.renderer.playout import PlayoutConfig
+    from services.renderer.service import RendererConfig, RendererService
+
+    if n_players < 1 or n_ticks < 8 or min(groups, default=0) < 1 or rate <= 0:
+        raise ValueError("run_service needs players >= 1, ticks >= 8, groups >= 1 and rate > 0")
+    avatar = studio_avatar(avatar_name)
+    warm = max(6, n_ticks // 6)  # until each player's frame interval is known (4 gaps)
+    out = {}
+    for g in groups:
+        net = InMemoryNetwork()
+        ranges = {}
+        for i in range(n_players):
+            name = f"p{i:02d}"
+            bus = InMemoryBus(net)
+            profile = bench_profile(name, avatar.vertex_map.n_params, np.random.default_rng([seed, i]))
+            bus.serve(profile_key("bench", name), encode_profile(profile))
+            bus.declare_token(online_key("bench", name))
+            ranges[name] = profile.ranges
+        now = [1000.0]
+        drawer = GridDrawer(*tile)
+        drawer.warm(avatar)
+        config = RendererConfig(session="bench", playout=PlayoutConfig(delay=0.02, adaptive=True),
+                                fetchers=0, keep_newest=3)
+        service = RendererService(InMemoryBus(net), config, {"cartoon": avatar}, drawer,
+                                  clock=lambda now=now: now[0])
+        service.step()
+        rng = np.random.default_rng(seed)
+        c = np.zeros((n_players, N_APPEARANCE))
+        events = []   # (delivery time, [(receiver time, key, payload)]) in order
+        for n in range(n_ticks):
+            c = 0.9 * c + 0.3 * rng.normal(size=c.shape)
+            tick = []
+            for j, name in enumerate(ranges):
+                capture = now[0] + 0.1 + n / rate
+                pose = np.array([0.05 * np.sin(n / 7 + j), 0.3 * np.sin(n / 11 + j), 0, 0, 0, 1.0])
+                frame = Frame(seq=n, capture_time=capture, pose=pose, appearance=np.clip(c[j], -3, 3),
+                              fit_error=0.1)
+                tick.append((capture + 0.003 + 0.004 * rng.random(), frame_key("bench", name),
+                             encode_frame(frame, ranges[name])))
+            tick.sort()
+            size = -(-len(tick) // g)
+            events += [(part[-1][0], part, n >= warm) for part in (tick[k:k + size]
+                                                                   for k in range(0, len(tick), size))]
+        inbox = service._frames.inbox
+        counted = {"steps": 0, "passes": 0, "drawn": 0}
+        cpu = main = 0.0
+        i = 0
+        now[0] = events[0][0]
+        while i < len(events):
+            measured = events[i][2]
+            while i < len(events) and events[i][0] <= now[0]:
+                for received, key, payload in events[i][1]:
+                    inbox.push(Message(key, payload, "put", received))
+                i += 1
+            c0, t0 = time.process_time(), time.thread_time()
+            drawn = service.step()
+            wake = service.next_wake()
+            if measured:
+                cpu += time.process_time() - c0
+                main += time.thread_time() - t0
+                counted["steps"] += 1
+                counted["passes"] += bool(drawn)
+                counted["drawn"] += len(drawn)
+            following = events[i][0] if i < len(events) else now[0]
+            now[0] = max(min(wake, following), now[0] + 1e-4)
+        service.close()
+        n = max(counted["drawn"], 1)
+        out[str(g)] = {**counted, "cpu_ms_per_player_frame": round(1000.0 * cpu / n, 4),
+                       "main_thread_ms_per_player_frame": round(1000.0 * main / n, 4)}
+    return {"players": n_players, "tile": f"{tile[0]}x{tile[1]}", "ticks": n_ticks, "rate_hz": rate,
+            "avatar": avatar_name, "by_arrival_groups": out, "load_1min": round(os.getloadavg()[0], 2),
+            "note": "the renderer service on a simulated clock over an in-memory bus (no network): "
+                    "CPU per drawn player frame, step + next_wake, warm-up ticks left out"}
+
+
 def render(parser: argparse.ArgumentParser):
     parser.add_argument("--json", type=Path, default=None, help="also write the JSON here")
     parser.add_argument("--frames", type=int, default=60, help="renders per run (default 60)")
@@ -146,17 +239,32 @@ def render(parser: argparse.ArgumentParser):
                         help="also time the renderer's grid of tiles for these avatars, comma "
                              "separated (e.g. cartoon,ogre,alien): CPU per player frame and picture "
                              "error per level-of-detail method")
-    parser.add_argument("--grid-only", action="store_true", help="only the grid figures")
+    parser.add_argument("--grid-only", action="store_true", help="only the grid and service figures")
     parser.add_argument("--players", type=int, default=64, help="tiles per grid pass (default 64)")
     parser.add_argument("--tile", default="160x120", help="grid tile size WxH (default 160x120)")
+    parser.add_argument("--service", default=None, metavar="GROUPS",
+                        help="also time the renderer service under a fixed load of --players "
+                             "players at 25 Hz on a simulated clock, each tick's frames arriving "
+                             "in this many bunches, comma separated (e.g. 1,4,16)")
 
     def run(args) -> int:
         from facecast.errors import UsageError
         if args.frames < 1 or args.runs < 1:
             raise UsageError("--frames and --runs must be at least 1")
-        if args.grid_only and not args.grid:
-            raise UsageError("--grid-only needs --grid AVATARS")
+        if args.grid_only and not (args.grid or args.service):
+            raise UsageError("--grid-only needs --grid AVATARS or --service GROUPS")
         result = {} if args.grid_only else run_render(args.frames, args.runs, args.seed)
+        if args.service:
+            from facecast.cliargs import parse_size
+
+            try:
+                groups = tuple(int(x) for x in args.service.split(","))
+            except ValueError:
+                raise UsageError(f"--service takes counts like 1,4,16, got {args.service!r}") from None
+            if args.players < 1 or min(groups) < 1:
+                raise UsageError("--players and the --service counts must be at least 1")
+            result["service"] = run_service(args.players, parse_size(args.tile, "--tile", "160x120"),
+                                            groups=groups, seed=args.seed)
         if args.grid:
             from facecast.cliargs import parse_size
 

@@ -228,6 +228,33 @@ def frame_bytes(n_aus: int) -> int:
                                   appearance=np.zeros(N_APPEARANCE), fit_error=0.5), profile.ranges))
 
 
+def process_cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of process ``pid`` so far (its threads included), from the
+    kernel's process table; None where there is none (not Linux, or the process is gone)."""
+    import os
+
+    try:
+        with open(f"/proc/{int(pid)}/stat", encoding="ascii") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def _world_pids(world: World) -> dict[str, list[int]]:
+    """The players' process and the router processes (routers run as threads have none)."""
+    routers = [r.child.proc.pid for r in (world.routers or ()) if hasattr(r, "child")]
+    return {"players": [world.child.pid], "routers": routers}
+
+
+def _cpu_of(pids: dict[str, list[int]]) -> dict[str, float | None]:
+    out = {}
+    for name, group in pids.items():
+        got = [process_cpu_seconds(pid) for pid in group]
+        out[name] = None if not group or any(g is None for g in got) else sum(got)
+    return out
+
+
 def _percentile(values, q):
     return float(np.percentile(values, q)) if len(values) else None
 
@@ -260,12 +287,15 @@ def _run_players(k: int, seconds: float, rate: float, size: tuple[int, int], see
                     raise UsageError(f"the renderer got {len(service.players)} of {k} profiles")
                 service.step()
                 time.sleep(0.01)
+            pids = _world_pids(world)
             world.go.set()
+            others0 = _cpu_of(pids)
             cpu0, wall0 = time.process_time(), time.monotonic()
             # the players stay 0.3 s after their last frame: their figures are taken before they go
             stats = run_renderer(service, RunOptions(duration=seconds + 0.2), threading.Event(),
                                  on_pass=on_pass)
             cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
+            others1 = _cpu_of(pids)
     finally:
         stop_world(world)
     sent_per_player = int(world.sent.value) // k
@@ -300,6 +330,12 @@ def _run_players(k: int, seconds: float, rate: float, size: tuple[int, int], see
             # second what it had
             "renderer_cpu_ms_per_frame": 1000.0 * cpu / max(len(every), 1),
             "renderer_cpu_cores": cpu / wall, "passes": len(passes),
+            # the publishing players' and the routers' CPU over the same time, per frame sent:
+            # with the renderer's, what 64 players at 25 Hz ask of one machine
+            **{f"{name}_cpu_ms_per_frame_sent": (None if others0[name] is None or others1[name] is None
+                                                 else 1000.0 * (others1[name] - others0[name])
+                                                 / max(int(world.sent.value), 1))
+               for name in pids},
             "tiles_per_pass_median": float(np.median(passes)) if passes else 0.0,
             "machine_load_1min": float(os.getloadavg()[0]),
             "inbox_dropped": stats["inbox"]["dropped"], "rejected": stats["rejected"],

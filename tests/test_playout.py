@@ -269,3 +269,123 @@ def test_adaptive_delay_equals_the_quantile_of_the_window_recomputed_each_frame(
     for q in (0.0, 0.37, 0.99, 1.0):
         assert sorted_quantile(values, q) == pytest.approx(float(np.quantile(values, q)))
         assert sorted_quantile(values, q, 7) == pytest.approx(float(np.quantile(values[:7], q)))
+
+
+def _eager_render(frames, t, cfg):
+    """The pose and C_G worked out in full on every look (as the buffer did before plans)."""
+    newest = frames[-1]
+    age = t - newest.capture_time
+    if t <= frames[0].capture_time:
+        return frames[0].pose, frames[0].appearance, "held", 1.0, frames[0].seq
+    if age <= 0:
+        i = next(k for k, f in enumerate(frames) if f.capture_time > t)
+        pose, app = interpolate(frames[i - 1], frames[i], t)
+        return pose, app, "interpolated", 1.0, frames[i].seq
+    weight = float(np.clip(1.0 - (age - cfg.max_extrapolation) / cfg.fade, 0.0, 1.0))
+    if len(frames) >= 2:
+        pose, app = interpolate(frames[-2], newest, newest.capture_time + min(age, cfg.max_extrapolation))
+        state = "extrapolated"
+    else:
+        pose, app, state = newest.pose, newest.appearance, "held"
+    return pose, app * weight, "stale" if weight < 1.0 else state, weight, newest.seq
+
+
+def test_a_plan_is_the_eager_answer_value_for_value_and_is_worked_out_only_when_asked():
+    """In every state (held before the first frame, interpolated, extrapolated, one frame
+    held, fading, faded), ``peek``'s plan gives bit for bit what working the picture out in full
+    gives, and the arithmetic is done only when its pose or C_G is asked for."""
+    from services.renderer import playout as playout_module
+    from services.renderer.playout import plan
+
+    rng = np.random.default_rng(3)
+    frames = [Frame(seq=s, capture_time=s * DT + rng.uniform(0, 0.004), pose=rng.normal(size=6),
+                    appearance=rng.normal(size=5), fit_error=0.1) for s in range(6)]
+    times = [f.capture_time for f in frames]
+    looks = [-0.01, 0.0, 0.013, 0.05, 0.1, 0.1 + 1e-9, 0.16, 0.2, 0.27, 0.33, 0.5, 2.0]
+    calls = []
+    real = playout_module.interpolate
+    try:
+        playout_module.interpolate = lambda a, b, t: calls.append(t) or real(a, b, t)
+        for kept in (frames, frames[-1:]):
+            for t in looks:
+                p = plan(kept, t, CFG, [f.capture_time for f in kept] if kept is frames else None)
+                pose, app, state, weight, seq = _eager_render(kept, t, CFG)
+                assert (p.state, p.weight, p.seq, p.render_time) == (state, weight, seq, t)
+                before = len(calls)
+                assert p.age == t - kept[-1].capture_time and len(calls) == before
+                assert np.array_equal(p.pose, pose) and np.array_equal(p.appearance, app)
+                assert np.array_equal(p.shown().appearance, app) and p.shown() is p.shown()
+                assert len(calls) - before <= 1  # worked out once, then kept
+    finally:
+        playout_module.interpolate = real
+    assert {plan(frames, t, CFG, times).state for t in looks} == {"held", "interpolated",
+                                                                  "extrapolated", "stale"}
+    assert plan([], 0.0, CFG) is None
+
+
+def test_the_kept_offset_and_times_follow_the_window_and_the_frames():
+    """The clock offset kept as frames arrive equals the minimum transit over the last
+    ``offset_window`` frames, also when the smallest leaves the window (twice, one of them a
+    tie) and after a sender restart; ``next_due`` equals a plain search of the kept frames."""
+    cfg = PlayoutConfig(delay=0.01, offset_window=5, capacity=4, staleness=10.0)
+    buffer = PlayerBuffer(cfg)
+    transits = [0.02, 0.004, 0.01, 0.004, 0.03, 0.05, 0.05, 0.06, 0.07, 0.08, 0.02, 0.09]
+    window = []
+    for seq, transit in enumerate(transits):
+        f = frame(seq)
+        assert buffer.push(f, seq * DT + transit) == "accepted"
+        window = (window + [seq * DT + transit - f.capture_time])[-cfg.offset_window:]
+        assert buffer.offset == min(window), seq
+        now = seq * DT + 0.005
+        t = now - buffer.offset - buffer.delay
+        ahead = [f.capture_time for f in buffer._frames if f.capture_time > t]
+        want = ahead[0] + buffer.offset + buffer.delay if ahead else None
+        assert buffer.next_due(now) == want
+        assert len(buffer._frames) <= cfg.capacity
+    assert buffer.push(frame(0, t=5.0), 5.0 + 0.5) == "accepted"   # a restart: a fresh window
+    assert buffer.counts["restart"] == 1 and buffer.offset == 0.5
+    assert buffer.sample(5.5 + 0.01).seq == 0
+
+
+def test_next_change_is_when_the_picture_moves_on_to_another_frame():
+    """``next_change`` is the due time of the frame the picture heads to while a later frame
+    waits behind it (the seq shown then changes), and None while it heads to the newest frame
+    (coming due changes only interpolated to extrapolated), where ``next_due`` still answers."""
+    buffer = PlayerBuffer(CFG)
+    feed(buffer, range(10))
+    base = OFFSET + LATENCY + CFG.delay
+    assert buffer.sample(0.105 + base).seq == 6
+    assert buffer.next_change(0.105 + base) == pytest.approx(0.12 + base)  # 7..9 wait behind 6
+    assert buffer.sample(0.17 + base).seq == 9
+    assert buffer.next_change(0.17 + base) is None
+    assert buffer.next_due(0.17 + base) == pytest.approx(0.18 + base)
+    assert buffer.sample(0.181 + base).seq == 9  # past its due time: still frame 9
+    one = PlayerBuffer(CFG)
+    feed(one, [0])
+    assert one.next_change(0.0) is None and one.next_due(-1.0 + base) == pytest.approx(base)
+    playout = Playout(CFG)
+    for s in range(3):
+        playout.push("a", frame(s), s * DT + OFFSET + LATENCY)
+        playout.push("b", frame(s), s * DT + OFFSET + LATENCY)
+    playout.push("b", frame(3), 3 * DT + OFFSET + LATENCY)
+    assert playout.next_change(0.025 + base) == pytest.approx(0.04 + base)  # b's frame 3 waits
+    assert playout.next_change(0.045 + base) is None
+
+
+def test_the_shown_capture_time_is_that_of_the_frame_shown_not_the_newest():
+    """A picture interpolated towards frame b is as old as b, even when newer frames wait behind it."""
+    buffer = PlayerBuffer(CFG)
+    feed(buffer, range(10))  # newest frame 9 at 0.18; the delay of 50 ms renders 2.5 frames back
+    now = 0.15 + OFFSET + LATENCY + CFG.delay
+    shown = buffer.sample(now)
+    assert shown.state == "interpolated" and shown.seq == 8  # between frames 7 and 8 (t = 0.15)
+    assert shown.capture_time == pytest.approx(8 * DT)
+    assert shown.render_time - shown.age == pytest.approx(9 * DT)  # the newest, which is not shown
+    held = PlayerBuffer(CFG)
+    feed(held, [3, 4])
+    first = held.sample(0.01 + OFFSET)  # before the first frame: frame 3 is held
+    assert first.state == "held" and first.capture_time == pytest.approx(3 * DT)
+    stale = PlayerBuffer(CFG)
+    feed(stale, [0, 1])
+    late = stale.sample(1.0 + OFFSET)
+    assert late.seq == 1 and late.capture_time == pytest.approx(DT)

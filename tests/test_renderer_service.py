@@ -182,3 +182,115 @@ def test_between_frames_a_player_is_redrawn_on_time_but_not_just_before_its_fram
     gaps = np.round(np.diff(later), 6)
     assert set(gaps) <= {0.04, 0.06}, drawn
     assert len(seqs) <= 2 * 11 + 4
+
+
+def test_after_a_lost_frame_no_redraw_comes_just_before_the_next_one():
+    from services.renderer.service import redraw_at
+
+    # frames every 100 ms from 0.0, redraws every 40 ms; the frame due at 0.1 was lost
+    assert redraw_at(0.08, 0.04, 0.0, 0.1) == pytest.approx(0.12)   # held off around 0.1
+    assert redraw_at(0.12, 0.04, 0.0, 0.1) == pytest.approx(0.16)   # between the two
+    assert redraw_at(0.16, 0.04, 0.0, 0.1) == pytest.approx(0.22)   # not at 0.20, just before 0.2
+    assert redraw_at(0.16, 0.04, 0.0, 0.1, skip_lost=False) == pytest.approx(0.20)  # the old rule
+    # two lost: around 0.3 as well; past half an interval after an expected frame: on time
+    assert redraw_at(0.26, 0.04, 0.0, 0.1) == pytest.approx(0.32)
+    assert redraw_at(0.33, 0.04, 0.0, 0.1) == pytest.approx(0.37)
+
+
+def test_a_lost_frame_costs_no_redraw_in_front_of_the_next_frame_in_the_loop():
+    """A player's frames every 100 ms with seq 6 lost, redraws every 35 ms, 1 ms steps of the
+    loop on the service's clock: between frames 5 and 7 the player is redrawn, but not within
+    half an interval before frame 7 comes (the old rule redrew 11 ms before it)."""
+    avatar = studio_avatar()
+    drawn = {}
+    for after_loss in (True, False):
+        now = [0.0]
+        config = RendererConfig(session="s", playout=PlayoutConfig(delay=0.01, max_extrapolation=0.5),
+                                fetchers=0, redraw_interval=0.035, expect_after_loss=after_loss)
+        net = InMemoryNetwork()
+        bus = InMemoryBus(net)
+        profile = bench_profile("alice", avatar.vertex_map.n_params, np.random.default_rng(0))
+        bus.serve(profile_key("s", "alice"), encode_profile(profile))
+        bus.declare_token(online_key("s", "alice"))
+        service = RendererService(InMemoryBus(net), config, {"cartoon": avatar}, CountingDrawer(),
+                                  clock=lambda now=now: now[0])
+        service.step()
+        times = []
+        for tick in range(1, 760):
+            now[0] = tick / 1000.0
+            if tick % 100 == 0 and tick != 600:
+                seq = tick // 100
+                service.playout.push("alice", Frame(seq=seq, capture_time=now[0] - 0.005,
+                                                    pose=np.array([0, 0.01 * seq, 0, 0, 0, 1.0]),
+                                                    appearance=np.full(24, 0.1 * seq), fit_error=0.1), now[0])
+                service.players["alice"].arrived(now[0])
+            times += [tick for _ in service.step()]
+        drawn[after_loss] = times
+    assert [t for t in drawn[True] if 500 < t < 700] and not [t for t in drawn[True] if 682 < t < 700]
+    assert [t for t in drawn[False] if 682 < t < 700] == [689]
+    assert 700 in drawn[True] and 700 in drawn[False]  # frame 7 itself is drawn when it comes
+
+
+def test_unchanged_players_cost_no_interpolation(monkeypatch):
+    """A step works out the pose and C_G only of the players it draws: with one of two players
+    sending, each step interpolates once, not for both."""
+    from services.renderer import playout as playout_module
+
+    calls = []
+    real = playout_module.interpolate
+    monkeypatch.setattr(playout_module, "interpolate", lambda a, b, t: calls.append(t) or real(a, b, t))
+    config = RendererConfig(session="s", playout=PlayoutConfig(delay=0.0, max_extrapolation=0.5,
+                                                               fade=1000.0),
+                            fetchers=0, redraw_interval=1000.0)
+    service, senders, drawer = world(["alice", "bob"], config)
+    service.step()
+    for seq in range(3):
+        for name in senders:
+            send(senders, name, seq)
+        service.step()
+    for seq in range(3, 8):
+        send(senders, "alice", seq)
+        calls.clear()
+        assert [d.player for d in service.step()] == ["alice"]
+        assert len(calls) <= 1
+
+
+def test_the_frame_interval_median_is_numpys():
+    from services.renderer.service import median_of
+
+    rng = np.random.default_rng(5)
+    for n in range(1, 18):
+        values = list(rng.exponential(0.04, n))
+        assert median_of(values) == float(np.median(values))
+
+
+def test_the_loop_wakes_only_when_something_is_drawn():
+    """Frames every 40 ms drawn when they come (each the newest of its player): the loop's next
+    wake is the next arrival, not the moment the frame already drawn comes due, so no step of
+    a loop that sleeps until ``next_wake`` or an arrival finds nothing to draw."""
+    now = [0.0]
+    config = RendererConfig(session="s", playout=PlayoutConfig(delay=0.01, max_extrapolation=0.5),
+                            fetchers=0, redraw_interval=1000.0)
+    avatar = studio_avatar()
+    net = InMemoryNetwork()
+    bus = InMemoryBus(net)
+    profile = bench_profile("alice", avatar.vertex_map.n_params, np.random.default_rng(0))
+    bus.serve(profile_key("s", "alice"), encode_profile(profile))
+    bus.declare_token(online_key("s", "alice"))
+    service = RendererService(InMemoryBus(net), config, {"cartoon": avatar}, CountingDrawer(),
+                              clock=lambda: now[0])
+    service.step()
+    arrivals = [0.04 * k + 0.003 for k in range(1, 20)]
+    steps = []
+    k = 0
+    while k < len(arrivals):
+        now[0] = min(service.next_wake(), arrivals[k])
+        if now[0] == arrivals[k]:
+            seq = k + 1
+            service.playout.push("alice", Frame(seq=seq, capture_time=now[0] - 0.003,
+                                                pose=np.array([0, 0.01 * seq, 0, 0, 0, 1.0]),
+                                                appearance=np.full(24, 0.1 * seq), fit_error=0.1), now[0])
+            service.players["alice"].arrived(now[0])
+            k += 1
+        steps.append([d.seq for d in service.step()])
+    assert steps == [[seq] for seq in range(1, 20)]

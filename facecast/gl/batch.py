@@ -444,16 +444,17 @@ class TileRenderer:
         page_width = self._page.shape[1] if self._page is not None else None
         places, size = pack([(tiles[i].camera.width, tiles[i].camera.height) for i in order], page_width)
         fbo = self._framebuffer(size)
+        # each tile's motion and place in one row of the motion texture, all rows at once
+        ordered = [tiles[i] for i in order]
         rows = np.zeros((len(order), _MOTION_TEXELS, 4), np.float32)
-        for row, (i, (x, y)) in enumerate(zip(order, places, strict=True)):
-            tile = tiles[i]
-            w, h = tile.camera.width, tile.camera.height
-            sR = float(tile.scale) * np.asarray(tile.rotation, dtype=np.float64)
-            rows[row, :3, :3] = sR
-            rows[row, :3, 3] = np.asarray(tile.translation, dtype=np.float64)
-            # GL row y is picture row y: the projection's y flip puts row 0 at the top
-            rows[row, 3] = (w / size[0], h / size[1], (w + 2 * x) / size[0] - 1.0,
-                            (h + 2 * y) / size[1] - 1.0)
+        scale = np.array([float(t.scale) for t in ordered])
+        rows[:, :3, :3] = scale[:, None, None] * np.array([t.rotation for t in ordered], dtype=np.float64)
+        rows[:, :3, 3] = np.array([t.translation for t in ordered], dtype=np.float64)
+        wh = np.array([(t.camera.width, t.camera.height) for t in ordered], dtype=np.float64)
+        xy = np.array(places, dtype=np.float64)
+        # GL row y is picture row y: the projection's y flip puts row 0 at the top
+        rows[:, 3, :2] = wh / size
+        rows[:, 3, 2:] = (wh + 2 * xy) / size - 1.0
         ctx, prog = self.ctx, self.program
         fbo.use()
         ctx.viewport = (0, 0, *size)

@@ -14,6 +14,10 @@ frame beyond the fastest one (its excess) is the jitter a delay must cover, so t
 arrives after its time was played), kept within a floor and a ceiling; frames later than the
 ceiling (stalls) are late whatever the delay and do not count. It grows at once and shrinks
 gently. The RFC 3550 inter-arrival jitter estimate is reported next to it.
+
+``peek`` answers as ``sample`` does with a Plan: the frames, state and weight to show, the pose
+and C_G worked out only when asked for, so that a renderer looking at many players on every step
+pays the arithmetic only for those it draws.
 """
 
 from __future__ import annotations
@@ -142,7 +146,9 @@ class JitterDelay:
 class Shown:
     """What to draw for one player. pose: (6,) float64; appearance: C_G (m,) float64 already faded
     by ``weight`` (1 = as fitted, 0 = neutral); state: one of STATES; seq: newest frame used;
-    render_time: on the sender's clock; age: render_time minus the newest frame's capture time."""
+    render_time: on the sender's clock; age: render_time minus the newest frame's capture time;
+    capture_time: that of frame ``seq`` (what a latency of the drawn picture is measured from; not
+    the newest frame's when the picture is interpolated towards an older one)."""
 
     pose: np.ndarray
     appearance: np.ndarray
@@ -151,6 +157,7 @@ class Shown:
     seq: int
     render_time: float
     age: float
+    capture_time: float
 
 
 def interpolate(a: Frame, b: Frame, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -162,36 +169,80 @@ def interpolate(a: Frame, b: Frame, t: float) -> tuple[np.ndarray, np.ndarray]:
 
 def fade_weight(past_newest: float, max_extrapolation: float, fade: float) -> float:
     """1 while ``past_newest`` (s since the newest frame) <= max_extrapolation, then linearly to 0."""
-    return float(np.clip(1.0 - (past_newest - max_extrapolation) / fade, 0.0, 1.0))
+    return min(max(1.0 - (past_newest - max_extrapolation) / fade, 0.0), 1.0)
 
 
-def render(frames: Sequence[Frame], t: float, config: PlayoutConfig) -> Shown | None:
-    """The pose and C_G to show at sender time ``t`` from ``frames`` sorted by capture time;
-    None when there are no frames."""
+class Plan:
+    """What to draw for one player at one render time, with its pose and C_G worked out only when
+    asked for (``pose``, ``appearance``, ``shown()``): a renderer that finds a player unchanged by
+    its seq and state never pays for them. The fields are those of ``Shown``; ``shown()`` is the
+    Shown that ``render`` gives, value for value. Made by ``plan``: the pose and C_G are frame
+    ``a``'s own, or (``b`` given) the line through frames ``a`` and ``b`` at sender time ``at``;
+    ``faded``: the C_G is then multiplied by ``weight``."""
+
+    __slots__ = ("_a", "_at", "_b", "_faded", "_shown", "age", "capture_time", "render_time", "seq", "state",
+                 "weight")
+
+    def __init__(self, a: Frame, b: Frame | None, at: float, faded: bool, state: str,
+                 weight: float, seq: int, render_time: float, age: float, capture_time: float) -> None:
+        self._a, self._b, self._at, self._faded = a, b, at, faded
+        self.state, self.weight, self.seq, self.render_time, self.age = state, weight, seq, render_time, age
+        self.capture_time = capture_time
+        self._shown: Shown | None = None
+
+    def shown(self) -> Shown:
+        if self._shown is None:
+            a, b = self._a, self._b
+            pose, app = (a.pose, a.appearance) if b is None else interpolate(a, b, self._at)
+            if self._faded:
+                app = app * self.weight
+            self._shown = Shown(pose, app, self.state, self.weight, self.seq, self.render_time, self.age,
+                                self.capture_time)
+        return self._shown
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self.shown().pose
+
+    @property
+    def appearance(self) -> np.ndarray:
+        return self.shown().appearance
+
+
+def plan(frames: Sequence[Frame], t: float, config: PlayoutConfig,
+         times: Sequence[float] | None = None) -> Plan | None:
+    """``render``'s answer before the arithmetic: which frames, state, weight and seq to show at
+    sender time ``t`` (None when there are no frames); ``times``: the frames' capture times, when
+    the caller keeps them."""
     if not frames:
         return None
     newest = frames[-1]
     age = t - newest.capture_time
     if t <= frames[0].capture_time:
         first = frames[0]
-        return Shown(first.pose, first.appearance, "held", 1.0, first.seq, t, age)
+        return Plan(first, None, t, False, "held", 1.0, first.seq, t, age, first.capture_time)
     if age <= 0:
-        times = [f.capture_time for f in frames]
+        if times is None:
+            times = [f.capture_time for f in frames]
         i = bisect.bisect_right(times, t)
         a, b = frames[i - 1], frames[min(i, len(frames) - 1)]
-        pose, app = interpolate(a, b, t)
-        return Shown(pose, app, "interpolated", 1.0, b.seq, t, age)
-    horizon = min(age, config.max_extrapolation)
-    if len(frames) >= 2:
-        pose, app = interpolate(frames[-2], newest, newest.capture_time + horizon)
-        state = "extrapolated"
-    else:
-        pose, app = newest.pose, newest.appearance
-        state = "held"
+        return Plan(a, b, t, False, "interpolated", 1.0, b.seq, t, age, b.capture_time)
     weight = fade_weight(age, config.max_extrapolation, config.fade)
-    if weight < 1.0:
-        state = "stale"
-    return Shown(pose, app * weight, state, weight, newest.seq, t, age)
+    if len(frames) >= 2:
+        # the line through the last two frames, at most max_extrapolation past the newest
+        at = newest.capture_time + min(age, config.max_extrapolation)
+        a, b, state = frames[-2], newest, "extrapolated"
+    else:
+        a, b, at, state = newest, None, t, "held"
+    return Plan(a, b, at, True, "stale" if weight < 1.0 else state, weight, newest.seq, t, age,
+                newest.capture_time)
+
+
+def render(frames: Sequence[Frame], t: float, config: PlayoutConfig) -> Shown | None:
+    """The pose and C_G to show at sender time ``t`` from ``frames`` sorted by capture time;
+    None when there are no frames."""
+    p = plan(frames, t, config)
+    return None if p is None else p.shown()
 
 
 class PlayerBuffer:
@@ -200,12 +251,15 @@ class PlayerBuffer:
     def __init__(self, config: PlayoutConfig = PlayoutConfig()) -> None:
         self.config = config
         self._frames: list[Frame] = []          # sorted by seq (and so by capture time)
+        self._times: list[float] = []           # their capture times, and their seqs: bisected
+        self._seqs: list[int] = []              # without a list made on every look
         self._floor = -1                         # newest seq already played past and dropped
         self._newest_time = -np.inf
         self._max_seq = -1
         self._seen: deque[int] = deque(maxlen=4 * config.capacity)
         self._seen_set: set[int] = set()
         self._delays: deque[float] = deque(maxlen=config.offset_window)
+        self._offset: float | None = None        # min(_delays), kept as frames come
         self.counts: dict[str, int] = dict.fromkeys(COUNTERS, 0)
         self.jitter = JitterDelay(config)
         self.late = 0        # frames that arrived after the render time had passed them
@@ -219,12 +273,12 @@ class PlayerBuffer:
     @property
     def offset(self) -> float | None:
         """Estimated receiver clock minus sender clock (s), None before the first frame."""
-        return min(self._delays) if self._delays else None
+        return self._offset
 
     def render_time(self, now: float) -> float | None:
         """Sender-clock time to show at receiver time ``now``."""
-        offset = self.offset
-        return None if offset is None else now - offset - self.delay
+        offset = self._offset
+        return None if offset is None else now - offset - self.jitter.delay
 
     def next_due(self, now: float) -> float | None:
         """Receiver time at which the next frame after the render time at ``now`` becomes due
@@ -232,11 +286,25 @@ class PlayerBuffer:
         t = self.render_time(now)
         if t is None:
             return None
-        times = [f.capture_time for f in self._frames]
+        times = self._times
         i = bisect.bisect_right(times, t)
         if i >= len(times):
             return None
-        return times[i] + self.offset + self.delay
+        return times[i] + self._offset + self.jitter.delay
+
+    def next_change(self, now: float) -> float | None:
+        """Receiver time at which what is shown at ``now`` moves on to another frame: the render
+        time passes the frame it is heading to, and a later frame is waiting (the frame at the
+        end of the buffer coming due changes only the state, interpolated to extrapolated, whose
+        redraws the renderer schedules itself); None when no later frame is waiting."""
+        t = self.render_time(now)
+        if t is None:
+            return None
+        times = self._times
+        i = bisect.bisect_right(times, t)
+        if i + 1 >= len(times):
+            return None
+        return times[i] + self._offset + self.jitter.delay
 
     def _remember(self, seq: int) -> None:
         if len(self._seen) == self._seen.maxlen:
@@ -244,12 +312,21 @@ class PlayerBuffer:
         self._seen.append(seq)
         self._seen_set.add(seq)
 
+    def _drop(self, n: int) -> None:
+        """Drop the ``n`` oldest frames (played past, or beyond the capacity)."""
+        if n > 0:
+            self._floor = max(self._floor, self._seqs[n - 1])
+            del self._frames[:n], self._times[:n], self._seqs[:n]
+
     def _reset(self) -> None:
         self._frames.clear()
+        self._times.clear()
+        self._seqs.clear()
         self._floor = -1
         self._seen.clear()
         self._seen_set.clear()
         self._delays.clear()
+        self._offset = None
         self.jitter.reset()
         self._newest_time = -np.inf
         self._max_seq = -1
@@ -273,7 +350,13 @@ class PlayerBuffer:
         self._max_seq = max(self._max_seq, frame.seq)
         self._remember(frame.seq)
         transit = arrival - frame.capture_time
-        self._delays.append(transit)
+        delays = self._delays
+        if self._offset is None or len(delays) == delays.maxlen and delays[0] == self._offset:
+            delays.append(transit)
+            self._offset = min(delays)     # the smallest left the window: look again
+        else:
+            delays.append(transit)
+            self._offset = min(self._offset, transit)
         t = self.render_time(arrival)
         if t is not None and frame.capture_time > self._newest_time - 1e-9:
             self.timed += 1
@@ -284,35 +367,38 @@ class PlayerBuffer:
         if frame.mode == "lost":
             self._newest_time = max(self._newest_time, frame.capture_time)
             return "lost"
-        seqs = [f.seq for f in self._frames]
-        i = bisect.bisect_left(seqs, frame.seq)
-        before = self._frames[i - 1].capture_time if i > 0 else -np.inf
-        after = self._frames[i].capture_time if i < len(self._frames) else np.inf
+        i = bisect.bisect_left(self._seqs, frame.seq)
+        before = self._times[i - 1] if i > 0 else -np.inf
+        after = self._times[i] if i < len(self._times) else np.inf
         if not before < frame.capture_time < after:
             return "disordered"
         self._frames.insert(i, frame)
+        self._times.insert(i, frame.capture_time)
+        self._seqs.insert(i, frame.seq)
         self._newest_time = max(self._newest_time, frame.capture_time)
-        while len(self._frames) > self.config.capacity:
-            self._floor = max(self._floor, self._frames.pop(0).seq)
+        self._drop(len(self._frames) - self.config.capacity)
         return "accepted"
 
-    def sample(self, now: float) -> Shown | None:
-        """What to draw at receiver time ``now``; None before any usable frame."""
+    def peek(self, now: float) -> Plan | None:
+        """What to draw at receiver time ``now`` as a Plan (its pose and C_G worked out when
+        asked for); None before any usable frame. Counts and drops frames as ``sample`` does."""
         t = self.render_time(now)
         if t is None or not self._frames:
             return None
         # frames wholly behind the render time are no longer needed: keep the last one at or before t
-        times = [f.capture_time for f in self._frames]
-        keep_from = max(bisect.bisect_right(times, t) - 1, 0)
+        keep_from = max(bisect.bisect_right(self._times, t) - 1, 0)
         if keep_from > 0 and len(self._frames) - keep_from < 2:
             keep_from = max(len(self._frames) - 2, 0)  # keep two for extrapolation
-        for dropped in self._frames[:keep_from]:
-            self._floor = max(self._floor, dropped.seq)
-        del self._frames[:keep_from]
-        shown = render(self._frames, t, self.config)
+        self._drop(keep_from)
+        shown = plan(self._frames, t, self.config, self._times)
         if shown is not None:
             self.counts[shown.state] += 1
         return shown
+
+    def sample(self, now: float) -> Shown | None:
+        """What to draw at receiver time ``now``; None before any usable frame."""
+        shown = self.peek(now)
+        return None if shown is None else shown.shown()
 
 
 class Playout:
@@ -336,9 +422,13 @@ class Playout:
 
     def sample(self, now: float) -> dict[str, Shown]:
         """player -> what to draw at receiver time ``now`` (players with nothing to show left out)."""
+        return {player: shown.shown() for player, shown in self.peek(now).items()}
+
+    def peek(self, now: float) -> dict[str, Plan]:
+        """As ``sample``, each player's answer a Plan whose pose and C_G are worked out when asked for."""
         shown = {}
         for player, buffer in self._players.items():
-            s = buffer.sample(now)
+            s = buffer.peek(now)
             if s is not None:
                 shown[player] = s
         return shown
@@ -346,6 +436,12 @@ class Playout:
     def next_due(self, now: float) -> float | None:
         """The earliest receiver time at which some player's next frame becomes due, or None."""
         due = [d for b in self._players.values() if (d := b.next_due(now)) is not None]
+        return min(due) if due else None
+
+    def next_change(self, now: float) -> float | None:
+        """The earliest receiver time at which some player's picture moves on to another frame
+        (``PlayerBuffer.next_change``), or None."""
+        due = [d for b in self._players.values() if (d := b.next_change(now)) is not None]
         return min(due) if due else None
 
     def delay_of(self, player: str) -> float:

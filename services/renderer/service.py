@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import queue
 import threading
 import time
@@ -47,7 +48,9 @@ class RendererConfig:
     fetchers: threads fetching profiles (0: fetch inside ``step``, as a test may want);
     redraw_interval: shortest time (s) between two draws of a player showing the same frame;
     keep_newest: decode only this many of each player's newest frames per step, skipping older
-    ones that a late step found waiting (None: every frame, as a test counting them wants)."""
+    ones that a late step found waiting (None: every frame, as a test counting them wants);
+    expect_after_loss: hold redraws off around the frame expected after a lost one as around the
+    next expected frame (``redraw_at``'s skip_lost; False: around the next expected one only)."""
 
     session: str
     player: str | None = None
@@ -58,6 +61,7 @@ class RendererConfig:
     fetchers: int = 4
     redraw_interval: float = 0.04
     keep_newest: int | None = None
+    expect_after_loss: bool = True
 
 
 @dataclass
@@ -86,13 +90,20 @@ class _Player:
         if self.last_arrival is not None and received > self.last_arrival:
             self.gaps.append(received - self.last_arrival)
             if len(self.gaps) >= 4:
-                self.interval = float(np.median(self.gaps))
+                self.interval = median_of(self.gaps)
         self.last_arrival = received if self.last_arrival is None else max(received, self.last_arrival)
 
     def frame_interval(self) -> float | None:
         """The player's usual time between frames (the median of the last gaps, kept up to date
         as frames arrive rather than on each redraw check), None before a few frames came."""
         return self.interval
+
+
+def median_of(values) -> float:
+    """``np.median`` of a few floats, value for value, without numpy's overhead."""
+    s = sorted(values)
+    n = len(s)
+    return float(s[n // 2]) if n % 2 else float((s[n // 2 - 1] + s[n // 2]) / 2.0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -121,16 +132,22 @@ MOVING = frozenset({"interpolated", "extrapolated"})  # states whose picture mov
 
 
 def redraw_at(last_draw: float, interval: float, last_arrival: float | None,
-              frame_interval: float | None) -> float:
+              frame_interval: float | None, skip_lost: bool = True) -> float:
     """When a player still showing the same frame is drawn again: ``interval`` after its last
     draw, unless its next frame is expected (``frame_interval`` after the ``last_arrival``)
     within half an interval of that. Then the frame itself is drawn when it comes (at once), and
     a redraw only half an interval after it was expected, if it is late: a redraw just before a
-    frame arrives would make the frame wait for it. Pure logic: the times are passed in."""
+    frame arrives would make the frame wait for it. ``skip_lost``: a frame that did not come
+    (lost on the way) leaves the next one expected a frame interval later, so the same holds
+    around each later multiple of the interval (False: around the first only, as before).
+    Pure logic: the times are passed in."""
     at = last_draw + interval
     if last_arrival is None or frame_interval is None:
         return at
     expected = last_arrival + frame_interval
+    if skip_lost and frame_interval > 0 and at > expected + interval / 2:
+        # the first expected frame is overdue: the one after it (or later) is expected next
+        expected += frame_interval * math.ceil((at - interval / 2 - expected) / frame_interval)
     if at >= expected - interval / 2:
         return max(at, expected + interval / 2)
     return at
@@ -321,7 +338,8 @@ class RendererService:
         return kept
 
     def _redraw_at(self, p: _Player) -> float:
-        return redraw_at(p.last_draw, self.config.redraw_interval, p.last_arrival, p.frame_interval())
+        return redraw_at(p.last_draw, self.config.redraw_interval, p.last_arrival, p.frame_interval(),
+                         self.config.expect_after_loss)
 
     def _changed(self, p: _Player, shown, now: float) -> bool:
         """Whether ``shown`` must be drawn: a new frame, or a start or end of the fade, at once;
@@ -348,7 +366,9 @@ class RendererService:
             if p.profile is None:
                 self._fetch_profile(name, p, now)
         todo = []
-        for name, shown in self.playout.sample(now).items():
+        # each player's picture as a Plan: its pose and C_G are worked out only for players drawn
+        # (or whose redraw is due), not for every player on every step
+        for name, shown in self.playout.peek(now).items():
             p = self.players.get(name)
             if p is None or p.atm is None:
                 self.counts["no_avatar"] += 1
@@ -370,7 +390,7 @@ class RendererService:
         self._pass_times.append(((time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3))
         out = []
         for name, p, shown, c_avatar in todo:
-            capture_time = shown.render_time - shown.age
+            capture_time = shown.capture_time
             p.drawn += 1
             self.counts["drawn"] += 1
             p.shown = (shown.seq, shown.state, shown.pose, shown.appearance)
@@ -392,9 +412,12 @@ class RendererService:
 
     def next_wake(self) -> float:
         """When (on the service's clock) ``step`` has something to draw next without new
-        arrivals: the next frame coming due, or a redraw of a player still changing."""
+        arrivals: the next time a player's picture moves on to another frame (a frame waiting
+        behind the one it heads to comes due), or a redraw of a player still changing."""
         now = self.clock()
-        wake = self.playout.next_due(now)
+        # a frame that is the newest of its player was drawn when it came: its coming due
+        # changes no seq, so only a later frame waiting behind it wakes the loop
+        wake = self.playout.next_change(now)
         wake = now + 1.0 if wake is None else wake
         interval = self.config.redraw_interval
         for p in self.players.values():

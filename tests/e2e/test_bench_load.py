@@ -27,4 +27,6 @@ def test_bench_stream_draws_every_player_through_two_routers():
     assert figures["by_players"] is figures["by_routers"]["2"]["by_players"]
     assert run["routers"] == 2 and run["players_drawn"] == 2 and set(run["per_player"]) == {"p00", "p01"}
     assert run["passes"] >= 1 and run["renderer_cpu_ms_per_frame"] > 0
+    # the publishers' and both router processes' CPU over the run, per frame sent
+    assert run["players_cpu_ms_per_frame_sent"] > 0 and run["routers_cpu_ms_per_frame_sent"] > 0
     assert 0 < run["delivered_total"] <= 1.0
