@@ -147,32 +147,42 @@ def test_a_redraw_never_comes_just_before_an_expected_frame():
     assert redraw_at(1.0, 0.04, 1.0, None) == pytest.approx(1.04)
 
 
-def test_between_frames_a_player_is_redrawn_on_time_but_not_just_before_its_frame():
-    """Frames every 100 ms, a redraw interval of 40 ms, a 10 ms playout delay, on the service's
-    clock: each frame is drawn in the step after it arrives; between two frames the player is
-    redrawn once (40 ms after the frame), not at 80 ms, just before the next one comes."""
-    now = [0.0]
+def alice_service(now, avatar, **config):
+    """A renderer service on the clock ``now`` (a one-item list) with one player, alice, joined
+    and her profile fetched: RendererConfig(session "s", a 10 ms playout delay, ``config``)."""
     config = RendererConfig(session="s", playout=PlayoutConfig(delay=0.01, max_extrapolation=0.5),
-                            fetchers=0, redraw_interval=0.04)
-    avatar = studio_avatar()
+                            fetchers=0, **config)
     net = InMemoryNetwork()
     bus = InMemoryBus(net)
     profile = bench_profile("alice", avatar.vertex_map.n_params, np.random.default_rng(0))
     bus.serve(profile_key("s", "alice"), encode_profile(profile))
     bus.declare_token(online_key("s", "alice"))
-    drawer = CountingDrawer()
-    service = RendererService(InMemoryBus(net), config, {"cartoon": avatar}, drawer, clock=lambda: now[0])
+    service = RendererService(InMemoryBus(net), config, {"cartoon": avatar}, CountingDrawer(),
+                              clock=lambda: now[0])
     service.step()
+    return service
+
+
+def push_alice(service, seq, capture_time, at):
+    """Alice's frame ``seq`` (pose and C_G linear in seq) arriving at ``at`` on the service's clock."""
+    service.playout.push("alice", Frame(seq=seq, capture_time=capture_time,
+                                        pose=np.array([0, 0.01 * seq, 0, 0, 0, 1.0]),
+                                        appearance=np.full(24, 0.1 * seq), fit_error=0.1), at)
+    service.players["alice"].arrived(at)
+
+
+def test_between_frames_a_player_is_redrawn_on_time_but_not_just_before_its_frame():
+    """Frames every 100 ms, a redraw interval of 40 ms, a 10 ms playout delay, on the service's
+    clock: each frame is drawn in the step after it arrives; between two frames the player is
+    redrawn once (40 ms after the frame), not at 80 ms, just before the next one comes."""
+    now = [0.0]
+    service = alice_service(now, studio_avatar(), redraw_interval=0.04)
     drawn = []
     for tick in range(1, 120):  # 1 ms steps of the loop for 1.2 s, a frame every 100 ms
         now[0] = tick / 100.0 if tick % 10 == 0 else now[0] + 0.01
         t = round(now[0], 6)
         if tick % 10 == 0:
-            seq = tick // 10
-            service.playout.push("alice", Frame(seq=seq, capture_time=t - 0.005,
-                                                pose=np.array([0, 0.01 * seq, 0, 0, 0, 1.0]),
-                                                appearance=np.full(24, 0.1 * seq), fit_error=0.1), t)
-            service.players["alice"].arrived(t)
+            push_alice(service, tick // 10, t - 0.005, t)
         drawn += [(t, d.seq) for d in service.step()]
     seqs = [s for _, s in drawn]
     for seq in range(1, 12):
@@ -205,16 +215,7 @@ def test_a_lost_frame_costs_no_redraw_in_front_of_the_next_frame_in_the_loop():
     drawn = {}
     for after_loss in (True, False):
         now = [0.0]
-        config = RendererConfig(session="s", playout=PlayoutConfig(delay=0.01, max_extrapolation=0.5),
-                                fetchers=0, redraw_interval=0.035, expect_after_loss=after_loss)
-        net = InMemoryNetwork()
-        bus = InMemoryBus(net)
-        profile = bench_profile("alice", avatar.vertex_map.n_params, np.random.default_rng(0))
-        bus.serve(profile_key("s", "alice"), encode_profile(profile))
-        bus.declare_token(online_key("s", "alice"))
-        service = RendererService(InMemoryBus(net), config, {"cartoon": avatar}, CountingDrawer(),
-                                  clock=lambda now=now: now[0])
-        service.step()
+        service = alice_service(now, avatar, redraw_interval=0.035, expect_after_loss=after_loss)
         times = []
         for tick in range(1, 760):
             now[0] = tick / 1000.0
@@ -269,28 +270,14 @@ def test_the_loop_wakes_only_when_something_is_drawn():
     wake is the next arrival, not the moment the frame already drawn comes due, so no step of
     a loop that sleeps until ``next_wake`` or an arrival finds nothing to draw."""
     now = [0.0]
-    config = RendererConfig(session="s", playout=PlayoutConfig(delay=0.01, max_extrapolation=0.5),
-                            fetchers=0, redraw_interval=1000.0)
-    avatar = studio_avatar()
-    net = InMemoryNetwork()
-    bus = InMemoryBus(net)
-    profile = bench_profile("alice", avatar.vertex_map.n_params, np.random.default_rng(0))
-    bus.serve(profile_key("s", "alice"), encode_profile(profile))
-    bus.declare_token(online_key("s", "alice"))
-    service = RendererService(InMemoryBus(net), config, {"cartoon": avatar}, CountingDrawer(),
-                              clock=lambda: now[0])
-    service.step()
+    service = alice_service(now, studio_avatar(), redraw_interval=1000.0)
     arrivals = [0.04 * k + 0.003 for k in range(1, 20)]
     steps = []
     k = 0
     while k < len(arrivals):
         now[0] = min(service.next_wake(), arrivals[k])
         if now[0] == arrivals[k]:
-            seq = k + 1
-            service.playout.push("alice", Frame(seq=seq, capture_time=now[0] - 0.003,
-                                                pose=np.array([0, 0.01 * seq, 0, 0, 0, 1.0]),
-                                                appearance=np.full(24, 0.1 * seq), fit_error=0.1), now[0])
-            service.players["alice"].arrived(now[0])
+            push_alice(service, k + 1, now[0] - 0.003, now[0])
             k += 1
         steps.append([d.seq for d in service.step()])
     assert steps == [[seq] for seq in range(1, 20)]
