@@ -61,17 +61,9 @@ def _publishers_main(endpoint: str, first: int, count: int, sessions: int, rate:
         b.__exit__(None, None, None)
 
 
-def _cpu_seconds(pid: int) -> float:
-    """utime + stime of a process (Linux /proc), seconds."""
-    import os
-
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def _run(n: int, routers: int, rate: float, seconds: float, procs: int, sessions: int,
          options: dict | None = None) -> dict:
+    from bench.stream import process_cpu_seconds
     from facecast.net import free_port
     from facecast.testing.processes import start_router
     from services.zenoh_bus import ZenohBus, zenoh_config
@@ -110,7 +102,7 @@ def _run(n: int, routers: int, rate: float, seconds: float, procs: int, sessions
                 raise UsageError("the benchmark's publishers did not start")
             time.sleep(1.0)  # routes in place
             sub.drain()
-            cpu0 = [_cpu_seconds(r.proc.pid) for r in chain]
+            cpu0 = [process_cpu_seconds(r.proc.pid) for r in chain]
             own0 = time.process_time()
             t0 = time.monotonic()
             go.set()
@@ -125,7 +117,7 @@ def _run(n: int, routers: int, rate: float, seconds: float, procs: int, sessions
                     seen.add((m.key, seq))
                     latencies.append(m.received - sent_at)
             wall = time.monotonic() - t0
-            cpu = [(_cpu_seconds(r.proc.pid) - c) / wall for r, c in zip(chain, cpu0, strict=True)]
+            cpu = [(process_cpu_seconds(r.proc.pid) - c) / wall for r, c in zip(chain, cpu0, strict=True)]
             subscriber_cpu = (time.process_time() - own0) / wall
             dropped = sub.inbox.dropped
         for child in children:

@@ -261,22 +261,21 @@ def row_space(am: AvatarModel, C_A: np.ndarray) -> np.ndarray:
 
 def follow_along_CG(model, follow: FollowAlong, fine_tune: str, rng: np.random.Generator,
                     quiet: bool = True, track=None,
-                    shape_emphasis: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    shape_emphasis: float = SHAPE_EMPHASIS) -> tuple[np.ndarray, np.ndarray]:
     """C_G of each follow-along frame under the gamer model -> (CG (n_kept, m), kept (n_kept,) indices).
 
     fine_tune "truth": from the synthetic gamer's true landmarks, as the key expressions were; otherwise
     the gamer model tracks the performance as the analyzer will, and frames where the track was lost
     (error above the tracker's lost_error, after re-initialising) are left out. track: the tracker's
     facecast.fit.tracker.TrackSettings (None: its defaults, the analyzer's); shape_emphasis: of the
-    "truth" parameters (gamer.gamer_params; None: gamer.SHAPE_EMPHASIS)."""
+    "truth" parameters (gamer.gamer_params)."""
     from facecast.fit.objective import KernelTables
     from facecast.fit.tracker import TrackSettings, track_frame
 
-    from .gamer import SHAPE_EMPHASIS, gamer_params, gray
+    from .gamer import gamer_params, gray
 
     if fine_tune == "truth":
-        lam = SHAPE_EMPHASIS if shape_emphasis is None else shape_emphasis
-        CG = np.stack([gamer_params(model, c, from_truth(c), lam) for c in follow.captures])
+        CG = np.stack([gamer_params(model, c, from_truth(c), shape_emphasis) for c in follow.captures])
         return CG, np.arange(len(CG))
     track = TrackSettings() if track is None else track
     tables = KernelTables.from_model(model)

@@ -273,24 +273,17 @@ def _percentiles(name: str, values_ms: list[float]) -> dict:
     return percentiles(name, values_ms, (50, 99))
 
 
-def latency_figures(drawn: list[dict], captured: dict[int, float] | None = None) -> dict:
+def latency_figures(drawn: list[dict]) -> dict:
     """The latency figures of the renderer's frame log (times in s, figures in ms), per frame at
     its first draw: capture -> drawn (``latency_ms``), capture -> arrival at the renderer (the fit,
     publishing and the network: ``transit_ms``) and arrival -> drawn (the renderer's share:
     ``arrival_to_drawn_ms``), that share split at the start of the drawing pass
     (``arrival_to_pass_ms``: waiting for the loop and the playout delay; ``pass_ms``: drawing); the
-    median playout delay over every draw, and draws per frame.
-
-    captured: seq -> the capture time of that frame (the analyzer's log). A line of the frame log
-    carries the capture time of the newest frame in the renderer's buffer when it was drawn, which
-    is a later frame than its ``seq`` when that one arrived before the drawing reached ``seq``
-    (a playout delay longer than a frame interval); the frame's own time is used where known."""
-    captured = {} if captured is None else captured
+    median playout delay over every draw, and draws per frame. Each line's capture time is that of
+    the frame it shows (``seq``; services.renderer.playout.Shown.capture_time)."""
     first: dict[int, dict] = {}
     for d in drawn:
-        seq = int(d["seq"])
-        if seq not in first:
-            first[seq] = {**d, "capture_time": captured.get(seq, d["capture_time"])}
+        first.setdefault(int(d["seq"]), d)
     lat = [1000.0 * (d["drawn_at"] - d["capture_time"]) for d in first.values()]
     arrived = [d for d in first.values() if d.get("arrived_at") is not None]
     transit = [1000.0 * (d["arrived_at"] - d["capture_time"]) for d in arrived]
@@ -387,7 +380,7 @@ def demo(parser: argparse.ArgumentParser):
             "withheld": a_stats.get("withheld"), "skipped": a_stats.get("skipped"),
             "reinitialised": a_stats.get("reinitialised"),
             "bytes_per_frame": a_stats["bytes_per_frame"],
-            **latency_figures(drawn, {int(e["seq"]): float(e["capture_time"]) for e in analyzed}),
+            **latency_figures(drawn),
             "retarget_err_mean": retarget_error(cache, analyzed, args.avatar),
             **retarget_fidelity(cache, analyzed, args.avatar, args.fps),
             "fit_ms_median": a_stats["fit_ms_median"],

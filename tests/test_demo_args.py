@@ -122,24 +122,6 @@ def test_the_demos_avatar_images_are_the_renderers(tmp_path):
     assert not np.array_equal(again[0], again[2])
 
 
-def test_latency_is_taken_from_each_frames_own_capture_time():
-    """A frame-log line carries the capture time of the newest frame in the renderer's buffer; when
-    frame 1 was first drawn, frame 2 had already arrived, so its line has frame 2's time. The
-    latency of frame 1 is from its own capture (the analyzer's log), 40 ms longer."""
-    drawn = [
-        {"seq": 0, "capture_time": 10.00, "arrived_at": 10.02, "drawn_at": 10.03, "delay": 0.06},
-        {"seq": 1, "capture_time": 10.08, "arrived_at": 10.06, "drawn_at": 10.09, "delay": 0.06},
-        {"seq": 2, "capture_time": 10.08, "arrived_at": 10.10, "drawn_at": 10.13, "delay": 0.06},
-    ]
-    captured = {0: 10.00, 1: 10.04, 2: 10.08}
-    logged, own = demo.latency_figures(drawn), demo.latency_figures(drawn, captured)
-    assert logged["latency_ms_p99"] == pytest.approx(49.6)
-    assert own["latency_ms_p99"] == pytest.approx(50.0) and own["latency_ms_p50"] == pytest.approx(50.0)
-    assert logged["latency_ms_p50"] == pytest.approx(30.0)
-    assert own["transit_ms_p50"] == pytest.approx(20.0) and logged["transit_ms_p50"] == pytest.approx(20.0)
-    assert demo.latency_figures(drawn, {})["latency_ms_p50"] == logged["latency_ms_p50"]
-
-
 def test_the_progress_count_reads_only_complete_new_lines(tmp_path):
     path = tmp_path / "log.jsonl"
     count = demo.LineCount(path)

@@ -283,26 +283,24 @@ class PlayerBuffer:
     def next_due(self, now: float) -> float | None:
         """Receiver time at which the next frame after the render time at ``now`` becomes due
         (the render time reaches its capture time); None when no such frame is waiting."""
-        t = self.render_time(now)
-        if t is None:
-            return None
-        times = self._times
-        i = bisect.bisect_right(times, t)
-        if i >= len(times):
-            return None
-        return times[i] + self._offset + self.jitter.delay
+        return self._due(now, 0)
 
     def next_change(self, now: float) -> float | None:
         """Receiver time at which what is shown at ``now`` moves on to another frame: the render
         time passes the frame it is heading to, and a later frame is waiting (the frame at the
         end of the buffer coming due changes only the state, interpolated to extrapolated, whose
         redraws the renderer schedules itself); None when no later frame is waiting."""
+        return self._due(now, 1)
+
+    def _due(self, now: float, waiting: int) -> float | None:
+        """Receiver time at which the render time at ``now`` reaches the next frame, when at least
+        ``waiting`` frames wait behind that one (else None)."""
         t = self.render_time(now)
         if t is None:
             return None
         times = self._times
         i = bisect.bisect_right(times, t)
-        if i + 1 >= len(times):
+        if i + waiting >= len(times):
             return None
         return times[i] + self._offset + self.jitter.delay
 
@@ -435,14 +433,13 @@ class Playout:
 
     def next_due(self, now: float) -> float | None:
         """The earliest receiver time at which some player's next frame becomes due, or None."""
-        due = [d for b in self._players.values() if (d := b.next_due(now)) is not None]
-        return min(due) if due else None
+        return min((d for b in self._players.values() if (d := b.next_due(now)) is not None), default=None)
 
     def next_change(self, now: float) -> float | None:
         """The earliest receiver time at which some player's picture moves on to another frame
         (``PlayerBuffer.next_change``), or None."""
-        due = [d for b in self._players.values() if (d := b.next_change(now)) is not None]
-        return min(due) if due else None
+        return min((d for b in self._players.values() if (d := b.next_change(now)) is not None),
+                   default=None)
 
     def delay_of(self, player: str) -> float:
         """The player's playout delay now (s); the configured one for an unknown player."""

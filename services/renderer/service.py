@@ -18,6 +18,7 @@ import json
 import logging
 import math
 import queue
+import statistics
 import threading
 import time
 from collections import deque
@@ -90,20 +91,13 @@ class _Player:
         if self.last_arrival is not None and received > self.last_arrival:
             self.gaps.append(received - self.last_arrival)
             if len(self.gaps) >= 4:
-                self.interval = median_of(self.gaps)
+                self.interval = float(statistics.median(self.gaps))  # np.median's, without its overhead
         self.last_arrival = received if self.last_arrival is None else max(received, self.last_arrival)
 
     def frame_interval(self) -> float | None:
         """The player's usual time between frames (the median of the last gaps, kept up to date
         as frames arrive rather than on each redraw check), None before a few frames came."""
         return self.interval
-
-
-def median_of(values) -> float:
-    """``np.median`` of a few floats, value for value, without numpy's overhead."""
-    s = sorted(values)
-    n = len(s)
-    return float(s[n // 2]) if n % 2 else float((s[n // 2 - 1] + s[n // 2]) / 2.0)
 
 
 @dataclass(frozen=True, eq=False)
