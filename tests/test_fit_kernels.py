@@ -107,3 +107,37 @@ def test_images_too_large_for_32_bit_indices_are_refused(tables, scene):
                                            strides=(0, 0, 0))
     with pytest.raises(DataError, match="32-bit"):
         ob.fused_moments(tables, huge, cams[:1], x[None])
+
+
+def _bits(a):
+    return np.ascontiguousarray(a, dtype=np.float64).view(np.uint64)
+
+
+@pytest.mark.parametrize("depth", [True, False])
+def test_compiled_pose_points_and_geometry_equal_numpy_bit_for_bit(model, tables, scene, depth):
+    """pose_points and geometry (compiled) against their numpy references: the same world points and
+    landmarks bit for bit and the same triangle visibility, on populations of 1 to 90 with the depth gene
+    and without, faces turned far away (hidden triangles), zero appearance and roll, and both cameras."""
+    cams, frame, x = scene
+    rng = np.random.default_rng(21 if depth else 22)
+    n_c = tables.n_params
+    x = x if depth else x[: n_c + 6]
+    x = np.concatenate([x, [0.03]]) if depth else x
+    for n in (1, 7, 90):
+        X = _population(model, x, rng, n, [0.3, 1.2, 0.3, 0.03, 0.03, 0.1] + ([0.02] if depth else []))
+        X[: max(n // 5, 1), :n_c] = 0.0
+        X[: max(n // 5, 1), n_c + 2] = 0.0
+        C, P = ob.split(X, n_c)
+        shapes = tables.shape_mean + np.tensordot(C, tables.shape_basis, axes=1)
+        pose = P if depth else P[:, :6]
+        np.testing.assert_array_equal(_bits(ob.pose_points(shapes, pose)),
+                                      _bits(ob.pose_points_reference(shapes, pose)))
+        for cam in cams:
+            lm, vis = ob.geometry(tables, X, cam)
+            ref_lm, ref_vis = ob.geometry_reference(tables, X, cam)
+            np.testing.assert_array_equal(_bits(lm), _bits(ref_lm))
+            np.testing.assert_array_equal(vis, ref_vis)
+            if n == 90:
+                assert 0 < vis.mean() < 1  # some triangles hidden, some seen
+    with pytest.raises(ob.UsageError, match="pose_points"):
+        ob.pose_points(np.zeros((2, 68, 3)), np.zeros((3, 6)))

@@ -259,3 +259,100 @@ def test_polynomial_mutation_keeps_bounds_and_shrinks_with_eta():
     np.testing.assert_array_equal(M, X)  # chance 0: unchanged
     with pytest.raises(UsageError):
         Operators(crossover="uniform")
+
+
+def _bits(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64).view(np.uint64)
+
+
+@pytest.mark.parametrize("case", range(40))
+def test_compiled_reproduction_equals_the_numpy_operators_bit_for_bit(case):
+    """reproduce() with the paper's operators (compiled) against reproduce_reference() (the numpy
+    operators): the same children bit for bit and the generator left in the same state, over population
+    and offspring sizes (odd ones too), gene counts, tournament sizes, crossover and mutation chances
+    (none: every child gets its one forced gene), per-gene sigmas, tied / infinite / NaN keys, genes at
+    their bounds, frozen genes (low == high) and signed zeros."""
+    g = np.random.default_rng(case)
+    n, d, n_off = int(g.integers(2, 60)), int(g.integers(1, 30)), int(g.integers(1, 70))
+    low = g.normal(size=d) - 1.0
+    high = low + g.random(d) * 2.0
+    if d > 2:
+        low[0] = high[0] = 0.0
+        high[1] = low[1]
+    X = low + g.random((n, d)) * (high - low)
+    X = np.where(g.random((n, d)) < 0.1, low, X)
+    X = np.where(g.random((n, d)) < 0.1, high, X)
+    if d > 2:
+        X[:, 0] = -0.0
+    keys = g.permutation(n).astype(float) if case % 3 else \
+        np.where(g.random(n) < 0.3, np.inf, g.integers(0, 4, n).astype(float))
+    if case % 7 == 0:
+        keys[0] = np.nan
+    ops = Operators(crossover_prob=(0.9, 0.0, 1.0)[case % 3],
+                    mutation_prob=(None, 0.25, 0.0, 1.0, 0.05)[case % 5],
+                    mutation_sigma=0.1 if case % 2 else tuple(g.random(d) * 0.2),
+                    tournament_size=1 + case % 3)
+    r1, r2 = np.random.default_rng(case + 1000), np.random.default_rng(case + 1000)
+    fast = ga.reproduce(X, keys, n_off, low, high, ops, r1)
+    ref = ga.reproduce_reference(X, keys, n_off, low, high, ops, r2)
+    assert fast.shape == ref.shape == (n_off, d)
+    np.testing.assert_array_equal(_bits(fast), _bits(ref))
+    assert r1.random() == r2.random()
+
+
+@pytest.mark.parametrize("case", range(40))
+def test_compiled_survival_equals_the_numpy_pieces(case):
+    """distinct_survival (compiled) against first_occurrence_reference() + survival(): the same indices,
+    ranks and crowding, with clones, all-clone populations, signed zeros, NaN and infinite objectives and
+    more survivors asked for than there are distinct chromosomes."""
+    g = np.random.default_rng(case)
+    n, d, m = int(g.integers(1, 120)), int(g.integers(1, 8)), int(g.integers(1, 4))
+    X = g.integers(0, 3, size=(n, d)).astype(float) if case % 2 else g.random((n, d))
+    if case % 5 == 0:
+        X[: n // 2] = X[0]
+    if case % 7 == 0 and n > 2:
+        X[1, 0], X[2, 0] = -0.0, 0.0
+    F = g.integers(0, 4, size=(n, m)).astype(float) if case % 3 else g.random((n, m))
+    if case % 4 == 0 and n > 3:
+        F[2, 0], F[3] = np.nan, np.inf
+    F = nsga2.finite_objectives(F)
+    k = int(g.integers(1, n + 3))
+    fast = nsga2.distinct_survival(X, F, k)
+    ref = nsga2.distinct_survival_reference(X, F, k)
+    for a, b in zip(fast, ref, strict=True):
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(ga.first_occurrence(X), ga.first_occurrence_reference(X))
+
+
+def test_nsga2_and_ga_runs_equal_the_numpy_reference_runs(monkeypatch):
+    """Whole runs (NSGA-II with the switch to the GA, on a two-objective problem with clones and NaN)
+    give the same populations bit for bit through the compiled paths and through the numpy reference."""
+    def run():
+        rng = np.random.default_rng(5)
+        low, high = np.full(6, -1.0), np.full(6, 1.0)
+        ops = Operators(crossover_prob=0.9, mutation_prob=0.25, mutation_sigma=0.08)
+        state = nsga2.nsga2_init(low, high, 30, rng, seed=np.zeros(6), seed_sigma=0.2, ops=ops)
+        for gen in range(12):
+            X = nsga2.nsga2_ask(state, rng)
+            X[:3] = X[0]  # clones
+            F = np.column_stack([np.sum((X - 0.3) ** 2, 1), np.sum((X + 0.3) ** 2, 1)])
+            F[gen % 7, 1] = np.nan
+            state = nsga2.nsga2_tell(state, X, F)
+        gstate = nsga2.to_single_objective(state, 0)
+        for _ in range(6):
+            X = ga.ga_ask(gstate, rng)
+            gstate = ga.ga_tell(gstate, X, np.sum(np.abs(X - 0.1), 1))
+        return state, gstate
+
+    fast = run()
+    monkeypatch.setattr(ga, "reproduce", ga.reproduce_reference)
+    monkeypatch.setattr(nsga2, "reproduce", ga.reproduce_reference)
+    monkeypatch.setattr(nsga2, "distinct_survival", nsga2.distinct_survival_reference)
+    monkeypatch.setattr(ga, "first_occurrence", ga.first_occurrence_reference)
+    ref = run()
+    for a, b in zip(fast, ref, strict=True):
+        np.testing.assert_array_equal(_bits(a.X), _bits(b.X))
+        np.testing.assert_array_equal(_bits(a.F), _bits(b.F))
+    np.testing.assert_array_equal(fast[0].rank, ref[0].rank)
+    np.testing.assert_array_equal(fast[0].crowd, ref[0].crowd)

@@ -103,3 +103,78 @@ def test_slanted_views_relative_yaw_and_refit(model, rig):
     r = multiview_start(model, list(lms), rig.cameras, dc_replace(MultiViewSettings(), slant_gain=1.0))
     _check_pose(model, r, P, tz, world)
     assert r.cameras_used == (0, 1, 2)
+
+
+def _same_start(a, b):
+    """Two multi-view starts equal up to rounding: cameras, pose, depth, appearance, landmarks, costs."""
+    assert a.cameras_used == b.cameras_used and a.dropped == b.dropped
+    np.testing.assert_allclose(a.P, b.P, rtol=0, atol=1e-9)
+    assert abs(a.tz - b.tz) < 1e-9
+    np.testing.assert_allclose(a.C, b.C, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(a.landmarks, b.landmarks, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(a.errors, b.errors, rtol=1e-8, atol=1e-9)
+    assert abs(a.prior_cost - b.prior_cost) <= 1e-8 * max(a.prior_cost, 1.0)
+
+
+@pytest.mark.parametrize("case", ["turned", "missing", "wrong", "one", "slanted", "mirrored"])
+def test_the_compiled_solver_gives_the_scipy_start(model, rig, case):
+    """The default compiled least squares against scipy's (``solver="scipy"``), the same algorithm: the
+    same start up to rounding, alternatives included, on starts that drop a camera, miss one, fit one
+    alone, refit slanted views and start on the wrong side of the face."""
+    from dataclasses import replace as dc_replace
+
+    from facecast.locate.multiview import MultiViewSettings
+
+    yaw = {"turned": 62.0, "missing": 20.0, "wrong": -25.0, "one": -40.0, "slanted": 50.0, "mirrored": -5.0}
+    lms, *_ = _truth(model, rig, yaw[case], seed=11 + len(case), noise_px=1.5)
+    given = list(lms)
+    settings = MultiViewSettings()
+    if case == "missing":
+        given[0] = None
+    elif case == "wrong":
+        given[2] = lms[2][::-1] + np.array([35.0, -12.0])
+    elif case == "one":
+        given = [None, lms[1], None]
+    elif case == "slanted":
+        settings = dc_replace(settings, slant_gain=1.0)
+    elif case == "mirrored":
+        given = [lm[::-1] for lm in lms]  # points in reverse order: a poor fit from every yaw
+    assert settings.solver == "numba"
+    fast = multiview_start(model, given, rig.cameras, settings)
+    ref = multiview_start(model, given, rig.cameras, dc_replace(settings, solver="scipy"))
+    _same_start(fast, ref)
+    assert len(fast.alternatives) == len(ref.alternatives)
+    for a, b in zip(fast.alternatives, ref.alternatives, strict=True):
+        _same_start(a, b)
+    if case == "wrong":
+        assert fast.dropped == (2,)
+
+
+def test_an_unknown_solver_is_refused():
+    from facecast.errors import UsageError
+    from facecast.locate.multiview import MultiViewSettings
+
+    with pytest.raises(UsageError, match="solver"):
+        MultiViewSettings(solver="lm")
+
+
+def test_a_tie_between_different_poses_takes_scipys_choice(model, rig, monkeypatch):
+    """ambiguous_start: starts that reached one minimum from two sides (poses within 1e-4, costs equal to
+    rounding) are not a tie; two poses apart (e.g. one rotation in two Euler forms) of the same cost are,
+    and then the compiled solver's start is scipy's, bit for bit."""
+    from facecast.locate import multiview
+    from facecast.locate.multiview import MultiViewSettings, ambiguous_start
+
+    x = np.array([0.1, 1.4875, -0.8, 0.05, -0.02, 0.04, 0.03])
+    near = x + 3e-5
+    euler = x + np.array([np.pi, np.pi - 2 * x[1], np.pi, 0, 0, 0, 0])
+    assert not ambiguous_start([(x, 10.0), (near, 10.0 + 1e-12)], x, 10.0)
+    assert ambiguous_start([(x, 10.0), (euler, 10.0 + 1e-12)], x, 10.0)
+    assert not ambiguous_start([(x, 10.0), (euler, 10.0 + 1e-5)], x, 10.0)
+    lms, *_ = _truth(model, rig, 70.0, seed=5)
+    ref = multiview_start(model, list(lms), rig.cameras, MultiViewSettings(solver="scipy"))
+    monkeypatch.setattr(multiview, "ambiguous_start", lambda *a, **k: True)
+    tied = multiview_start(model, list(lms), rig.cameras)
+    for a, b in ((tied.P, ref.P), (tied.C, ref.C), (tied.landmarks, ref.landmarks)):
+        np.testing.assert_array_equal(a, b)
+    assert tied.tz == ref.tz

@@ -1,5 +1,6 @@
 """The multi-view start's analytic Jacobian: equal to central differences of its residuals, in the pose-only
-and in the full (pose and appearance) least squares; the start it gives equals the finite-difference one."""
+and in the full (pose and appearance) least squares; the start it gives equals the finite-difference one.
+These run scipy's least squares (``solver="scipy"``), the reference the compiled solver is tested against."""
 
 import numpy as np
 import pytest
@@ -7,6 +8,7 @@ from scipy.optimize import least_squares
 
 from facecast.aam.model import build_from_samples
 from facecast.locate import multiview
+from facecast.locate.multiview import MultiViewSettings
 from facecast.studio.rig import make_rig
 from facecast.testing.synthetic_faces import synthetic_samples
 
@@ -15,6 +17,9 @@ def central_differences(fun, x: np.ndarray, h: float = 1e-6) -> np.ndarray:
     """(n_residuals, x.size) derivatives of fun at x by central differences."""
     cols = [(fun(x + h * e) - fun(x - h * e)) / (2 * h) for e in np.eye(x.size)]
     return np.stack(cols, axis=1)
+
+
+SCIPY = MultiViewSettings(solver="scipy")
 
 
 @pytest.fixture(scope="module")
@@ -46,19 +51,19 @@ def test_jacobian_equals_finite_differences(case, monkeypatch):
         return least_squares(fun, x0, jac=jac, args=args, **kw)
 
     monkeypatch.setattr(multiview, "least_squares", spy)
-    multiview.multiview_start(model, lms, cameras)
+    multiview.multiview_start(model, lms, cameras, SCIPY)
     assert min(checked) == 7 and max(checked) == 7 + model.n_params
 
 
 def test_start_equals_the_finite_difference_start(case, monkeypatch):
     model, cameras, lms = case
-    fast = multiview.multiview_start(model, lms, cameras)
+    fast = multiview.multiview_start(model, lms, cameras, SCIPY)
 
     def numeric(fun, x0, jac=None, **kw):
         return least_squares(fun, x0, **kw)
 
     monkeypatch.setattr(multiview, "least_squares", numeric)
-    slow = multiview.multiview_start(model, lms, cameras)
+    slow = multiview.multiview_start(model, lms, cameras, SCIPY)
     np.testing.assert_allclose(fast.P, slow.P, atol=1e-4)
     np.testing.assert_allclose(fast.tz, slow.tz, atol=1e-4)
     np.testing.assert_allclose(fast.C, slow.C, atol=1e-3 * float(np.max(model.c_std)))

@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from numba import njit
 
 from ..errors import UsageError
 
@@ -210,7 +211,80 @@ def scheduled(ops: Operators, sigma: float) -> Operators:
 
 def reproduce(X: np.ndarray, keys: np.ndarray, n_offspring: int, low: np.ndarray, high: np.ndarray,
               ops: Operators, rng: np.random.Generator) -> np.ndarray:
-    """Tournament on ``keys`` (smaller wins), crossover and mutation as ``ops`` says -> (n_offspring, d)."""
+    """Tournament on ``keys`` (smaller wins), crossover and mutation as ``ops`` says -> (n_offspring, d).
+
+    The paper's operators (two-point crossover, Gaussian mutation) run in compiled code on random
+    numbers drawn as :func:`reproduce_reference` draws them, in the same order, so both give the same
+    children bit for bit; the other operators run :func:`reproduce_reference`."""
+    if ops.crossover != "two_point" or ops.mutation != "gaussian":
+        return reproduce_reference(X, keys, n_offspring, low, high, ops, rng)
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    n, d = X.shape
+    n_pairs = (n_offspring + 1) // 2
+    # the draws of tournament(), two_point_crossover() and gaussian_mutation(), in their order
+    contestants = rng.integers(0, len(keys), size=(2 * n_pairs, ops.tournament_size))
+    cuts = rng.integers(0, d + 1, size=(n_pairs, 2))
+    cross = rng.random((n_pairs, 1))
+    p_m = 1.0 / d if ops.mutation_prob is None else ops.mutation_prob
+    normal = rng.normal(size=(n_offspring, d))
+    hit = rng.random((n_offspring, d)) < p_m
+    none = ~hit.any(axis=1)
+    forced = rng.integers(0, d, size=int(none.sum()))
+    scale = np.broadcast_to(np.asarray(ops.mutation_sigma, dtype=np.float64) * (high - low), (d,))
+    out = np.empty((n_offspring, d))
+    low = np.ascontiguousarray(low, dtype=np.float64)
+    high = np.ascontiguousarray(high, dtype=np.float64)
+    keys = np.asarray(keys, dtype=np.float64)
+    _paper_children(X, keys, contestants, cuts, cross, float(ops.crossover_prob), normal,
+                    np.ascontiguousarray(scale), hit, forced, low, high, out)
+    return out
+
+
+@njit(cache=True)
+def _paper_children(X, keys, contestants, cuts, cross, crossover_prob, normal, scale, hit, forced, low, high,
+                    out):  # pragma: no cover
+    """The children of :func:`reproduce` with the paper's operators from their random draws, the same
+    arithmetic as tournament(), two_point_crossover() and gaussian_mutation() (np.clip's rule included)."""
+    n_sel, size = contestants.shape
+    n_pairs = n_sel // 2
+    d = X.shape[1]
+    parents = np.empty(n_sel, dtype=np.int64)
+    for i in range(n_sel):  # np.argmin: the first smallest key (a NaN counts as smallest)
+        best = contestants[i, 0]
+        kb = keys[best]
+        for j in range(1, size):
+            c = contestants[i, j]
+            kc = keys[c]
+            if not np.isnan(kb) and (kc < kb or np.isnan(kc)):
+                best, kb = c, kc
+        parents[i] = best
+    k = 0
+    for r in range(out.shape[0]):
+        pair = r if r < n_pairs else r - n_pairs
+        a = parents[pair] if r < n_pairs else parents[n_pairs + pair]
+        b = parents[n_pairs + pair] if r < n_pairs else parents[pair]
+        lo = min(cuts[pair, 0], cuts[pair, 1])
+        hi = max(cuts[pair, 0], cuts[pair, 1])
+        crossed = cross[pair, 0] < crossover_prob
+        any_hit = False
+        for j in range(d):
+            any_hit = any_hit or hit[r, j]
+        extra = -1
+        if not any_hit:  # a child must differ from its parents: a row without a mutated gene gets one
+            extra = forced[k]
+            k += 1
+        for j in range(d):
+            v = X[b, j] if crossed and lo <= j < hi else X[a, j]
+            v = v + (normal[r, j] * scale[j] if hit[r, j] or j == extra else 0.0)
+            if not np.isnan(v):
+                v = v if v > low[j] else low[j]
+                v = v if v < high[j] else high[j]
+            out[r, j] = v
+
+
+def reproduce_reference(X: np.ndarray, keys: np.ndarray, n_offspring: int, low: np.ndarray, high: np.ndarray,
+                        ops: Operators, rng: np.random.Generator) -> np.ndarray:
+    """:func:`reproduce` from the numpy operators (the reference in tests, and the SBX / polynomial path)."""
     n_pairs = (n_offspring + 1) // 2
     parents = tournament(keys, 2 * n_pairs, rng, ops.tournament_size)
     A, B = X[parents[:n_pairs]], X[parents[n_pairs:]]
@@ -273,8 +347,16 @@ def first_occurrence(X: np.ndarray) -> np.ndarray:
     """True for the first copy of every distinct row of X, False for exact duplicates. (n, d) -> (n,) bool.
 
     Survival ranks clones after every distinct chromosome so that they never crowd the others out. Rows
-    compare by their exact bit patterns (as np.unique(X, axis=0) compares them), sorted as byte strings.
-    """
+    compare by their exact bit patterns (as np.unique(X, axis=0) compares them); the first copy is the one
+    with the lowest index."""
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    if X.ndim != 2:
+        raise UsageError(f"first_occurrence expects a (n, d) array, got shape {X.shape}")
+    return first_rows(X.view(np.uint64))
+
+
+def first_occurrence_reference(X: np.ndarray) -> np.ndarray:
+    """:func:`first_occurrence` through np.unique on the rows as byte strings (the reference in tests)."""
     X = np.ascontiguousarray(X)
     is_first = np.zeros(len(X), dtype=bool)
     if len(X) == 0:
@@ -283,6 +365,26 @@ def first_occurrence(X: np.ndarray) -> np.ndarray:
     _, first = np.unique(rows, return_index=True)
     is_first[first] = True
     return is_first
+
+
+@njit(cache=True)
+def first_rows(bits):  # pragma: no cover
+    """first_occurrence on the rows' bit patterns (n, d) uint64: each row against the earlier first copies."""
+    n, d = bits.shape
+    first = np.ones(n, dtype=np.bool_)
+    for i in range(n):
+        for j in range(i):
+            if not first[j]:
+                continue
+            same = True
+            for k in range(d):
+                if bits[i, k] != bits[j, k]:
+                    same = False
+                    break
+            if same:
+                first[i] = False
+                break
+    return first
 
 
 def _nan_last(F: np.ndarray) -> np.ndarray:

@@ -81,22 +81,23 @@ def _shape_one(c, shape_mean, shape_basis, shape):  # pragma: no cover
 
 
 @njit(cache=True, fastmath=False)
+def euler_terms(a, b, c):  # pragma: no cover
+    """The nine entries, row by row, of R = Rz(c) @ Ry(b) @ Rx(a) (``euler_to_matrix``'s order of
+    products)."""
+    cp, sp = np.cos(a), np.sin(a)
+    cy, sy = np.cos(b), np.sin(b)
+    cr, sr = np.cos(c), np.sin(c)
+    return (cr * cy, cr * sy * sp - sr * cp, cr * sy * cp + sr * sp,
+            sr * cy, sr * sy * sp + cr * cp, sr * sy * cp - cr * sp,
+            -sy, cy * sp, cy * cp)
+
+
+@njit(cache=True, fastmath=False)
 def _geometry_one(shape, pose, K, Rc, tc, centre, triangles, lm, vis, world, depth):  # pragma: no cover
     """Landmarks (68, 2) into ``lm`` and triangle visibility (n_tri,) into ``vis`` for one chromosome's
     shape (68, 3) and pose (7,); world (68, 3) and depth (68,) are scratch."""
     n_pts = shape.shape[0]
-    cp, sp = np.cos(pose[0]), np.sin(pose[0])
-    cy, sy = np.cos(pose[1]), np.sin(pose[1])
-    cr, sr = np.cos(pose[2]), np.sin(pose[2])
-    r00 = cr * cy
-    r01 = cr * sy * sp - sr * cp
-    r02 = cr * sy * cp + sr * sp
-    r10 = sr * cy
-    r11 = sr * sy * sp + cr * cp
-    r12 = sr * sy * cp - cr * sp
-    r20 = -sy
-    r21 = cy * sp
-    r22 = cy * cp
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = euler_terms(pose[0], pose[1], pose[2])
     scale = pose[5]
     for k in range(n_pts):
         x = shape[k, 0]
@@ -132,6 +133,53 @@ def _geometry_one(shape, pose, K, Rc, tc, centre, triangles, lm, vis, world, dep
         vz = centre[2] - (world[a, 2] + world[b, 2] + world[d, 2]) / 3.0
         vis[t] = (nx * vx + ny * vy + nz * vz > 0) and depth[a] > 1e-6 and depth[b] > 1e-6 \
             and depth[d] > 1e-6
+
+
+@njit(cache=True, fastmath=False)
+def pose_points_nb(shapes, P, out):  # pragma: no cover
+    """``objective.pose_points``: shapes (n, k, 3), P (n, 6 or 7) -> out (n, k, 3), the numpy reference's
+    arithmetic in its order (the rotation as ``euler_to_matrix_batch`` writes it; each coordinate's
+    three products summed as np.einsum sums them, the first and third, then the second; then scaled,
+    then shifted)."""
+    depth = P.shape[1] > 6
+    for i in range(shapes.shape[0]):
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = euler_terms(P[i, 0], P[i, 1], P[i, 2])
+        s = P[i, 5]
+        tz = P[i, 6] if depth else 0.0
+        for k in range(shapes.shape[1]):
+            x = shapes[i, k, 0]
+            y = shapes[i, k, 1]
+            z = shapes[i, k, 2]
+            out[i, k, 0] = ((r00 * x + r02 * z) + r01 * y) * s + P[i, 3]
+            out[i, k, 1] = ((r10 * x + r12 * z) + r11 * y) * s + P[i, 4]
+            wz = ((r20 * x + r22 * z) + r21 * y) * s
+            out[i, k, 2] = wz + tz if depth else wz
+
+
+@njit(cache=True, fastmath=False)
+def visible_nb(world, depth, triangles, centre, vis):  # pragma: no cover
+    """``objective.geometry``'s triangle visibility: world (n, k, 3), depth (n, k) -> vis (n, n_tri), a
+    triangle facing the camera centre (np.cross's normal, the dot product summed in np.einsum's order)
+    with every corner in front of the camera."""
+    for i in range(world.shape[0]):
+        for t in range(triangles.shape[0]):
+            a = triangles[t, 0]
+            b = triangles[t, 1]
+            d = triangles[t, 2]
+            e1x = world[i, b, 0] - world[i, a, 0]
+            e1y = world[i, b, 1] - world[i, a, 1]
+            e1z = world[i, b, 2] - world[i, a, 2]
+            e2x = world[i, d, 0] - world[i, a, 0]
+            e2y = world[i, d, 1] - world[i, a, 1]
+            e2z = world[i, d, 2] - world[i, a, 2]
+            nx = e1y * e2z - e1z * e2y
+            ny = e1z * e2x - e1x * e2z
+            nz = e1x * e2y - e1y * e2x
+            vx = centre[0] - (world[i, a, 0] + world[i, b, 0] + world[i, d, 0]) / 3.0
+            vy = centre[1] - (world[i, a, 1] + world[i, b, 1] + world[i, d, 1]) / 3.0
+            vz = centre[2] - (world[i, a, 2] + world[i, b, 2] + world[i, d, 2]) / 3.0
+            vis[i, t] = ((nx * vx + nz * vz) + ny * vy > 0) and depth[i, a] > 1e-6 \
+                and depth[i, b] > 1e-6 and depth[i, d] > 1e-6
 
 
 # Warped-box corners closer than this (pixels) to the image border take the per-pixel bounds checks.

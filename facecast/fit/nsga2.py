@@ -18,7 +18,8 @@ from .ga import (
     GAState,
     Operators,
     check_bounds,
-    first_occurrence,
+    first_occurrence_reference,
+    first_rows,
     frozen,
     ga_from_population,
     initial_population,
@@ -26,7 +27,7 @@ from .ga import (
 )
 
 
-def _clean(F) -> np.ndarray:
+def finite_objectives(F) -> np.ndarray:
     F = np.asarray(F, dtype=np.float64)
     if F.ndim == 1:
         F = F[:, None]
@@ -35,7 +36,7 @@ def _clean(F) -> np.ndarray:
 
 def dominance_matrix(F) -> np.ndarray:
     """D[i, j] is True when point i dominates point j. F: (n, m) -> (n, n) bool."""
-    F = _clean(F)
+    F = finite_objectives(F)
     le = np.all(F[:, None, :] <= F[None, :, :], axis=-1)
     lt = np.any(F[:, None, :] < F[None, :, :], axis=-1)
     return le & lt
@@ -65,7 +66,7 @@ def crowding_distance(F) -> np.ndarray:
     averaged over objectives; the extreme points of any objective get +inf, and fronts of two or
     fewer points are all +inf. An objective with zero range contributes nothing.
     """
-    F = _clean(F)
+    F = finite_objectives(F)
     n, m = F.shape
     if n <= 2:
         return np.full(n, np.inf)
@@ -83,7 +84,7 @@ def crowding_distance(F) -> np.ndarray:
 
 def rank_and_crowding_reference(F) -> tuple[np.ndarray, np.ndarray]:
     """:func:`rank_and_crowding` from the numpy pieces, front by front (the reference in tests)."""
-    F = _clean(F)
+    F = finite_objectives(F)
     ranks = fast_non_dominated_sort(F)
     crowd = np.empty(len(F))
     for r in range(ranks.max() + 1 if len(F) else 0):
@@ -168,7 +169,7 @@ def _rank_crowd_numba(F, ranks, crowd):  # pragma: no cover
 
 def rank_and_crowding(F) -> tuple[np.ndarray, np.ndarray]:
     """Ranks (n,) and crowding distances (n,) computed front by front. F: (n, m)."""
-    F = np.ascontiguousarray(_clean(F))
+    F = np.ascontiguousarray(finite_objectives(F))
     ranks = np.empty(len(F), dtype=np.int64)
     crowd = np.empty(len(F))
     if len(F):
@@ -186,9 +187,69 @@ def survival(F, n_survive: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return order, ranks[order], crowd[order]
 
 
-def _distinct_survival(X, F, n_survive):
-    """:func:`survival` over the distinct chromosomes, exact clones appended only if too few remain."""
-    first = first_occurrence(X)
+def distinct_survival(X, F, n_survive):
+    """:func:`survival` over the distinct chromosomes, exact clones appended only if too few remain.
+    X: (n, d), F: (n, m) with NaN already +inf -> (indices (n_survive,), their ranks, their crowding)."""
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    return _distinct_survival_nb(X.view(np.uint64), np.ascontiguousarray(F, dtype=np.float64), int(n_survive))
+
+
+@njit(cache=True)
+def _distinct_survival_nb(bits, F, n_survive):  # pragma: no cover
+    """The compiled :func:`distinct_survival` (bits: the chromosomes' bit patterns, (n, d) uint64): the
+    same choices as first_occurrence(), survival() (np.lexsort((-crowd, ranks)) as a stable insertion
+    sort) and the clones appended after."""
+    first = first_rows(bits)
+    n, m = F.shape
+    n_u = 0
+    for i in range(n):
+        n_u += first[i]
+    uniq = np.empty(n_u, dtype=np.int64)
+    clones = np.empty(n - n_u, dtype=np.int64)
+    a = 0
+    for i in range(n):
+        if first[i]:
+            uniq[a] = i
+            a += 1
+        else:
+            clones[i - a] = i
+    Fu = np.empty((n_u, m))
+    for q in range(n_u):
+        for k in range(m):
+            Fu[q, k] = F[uniq[q], k]
+    ranks = np.empty(n_u, dtype=np.int64)
+    crowd = np.empty(n_u)
+    if n_u:
+        _rank_crowd_numba(Fu, ranks, crowd)
+    order = np.empty(n_u, dtype=np.int64)
+    for q in range(n_u):  # lower rank first, then larger crowding; ties keep their order
+        j = q - 1
+        while j >= 0 and (ranks[order[j]] > ranks[q]
+                          or (ranks[order[j]] == ranks[q] and -crowd[order[j]] > -crowd[q])):
+            order[j + 1] = order[j]
+            j -= 1
+        order[j + 1] = q
+    n_keep = min(n_survive, n_u)
+    n_extra = min(max(n_survive - n_keep, 0), n - n_u)
+    idx = np.empty(n_keep + n_extra, dtype=np.int64)
+    rank = np.empty(n_keep + n_extra, dtype=np.int64)
+    crowding = np.empty(n_keep + n_extra)
+    top = 0
+    for q in range(n_keep):
+        idx[q] = uniq[order[q]]
+        rank[q] = ranks[order[q]]
+        crowding[q] = crowd[order[q]]
+        top = max(top, rank[q] + 1)
+    for q in range(n_extra):
+        idx[n_keep + q] = clones[q]
+        rank[n_keep + q] = top
+        crowding[n_keep + q] = 0.0
+    return idx, rank, crowding
+
+
+def distinct_survival_reference(X, F, n_survive):
+    """:func:`distinct_survival` from the numpy pieces (the reference in tests)."""
+    first = first_occurrence_reference(X)
     uniq, clones = np.flatnonzero(first), np.flatnonzero(~first)
     idx, rank, crowd = survival(F[uniq], n_survive)
     idx = uniq[idx]
@@ -247,7 +308,7 @@ def nsga2_from_population(X, F, low, high, *, generation: int = 0, n_evals: int 
     """An evaluated state from a population X (n, d) and its objectives F (n, m)."""
     low, high = check_bounds(low, high)
     X = np.asarray(X, dtype=np.float64)
-    F = _clean(F)
+    F = finite_objectives(F)
     idx, rank, crowd = survival(F, len(X))
     return NSGA2State(X=frozen(X[idx]), F=frozen(F[idx]), rank=frozen(rank, np.int64),
                       crowd=frozen(crowd), low=frozen(low), high=frozen(high), pop_size=len(X),
@@ -265,7 +326,7 @@ def nsga2_ask(state: NSGA2State, rng: np.random.Generator) -> np.ndarray:
 def nsga2_tell(state: NSGA2State, X, F) -> NSGA2State:
     """The next state after evaluating ``X`` (n, d) to ``F`` (n, m)."""
     X = np.asarray(X, dtype=np.float64)
-    F = _clean(F)
+    F = finite_objectives(F)
     if X.ndim != 2 or X.shape[1] != state.low.size or len(F) != len(X):
         raise UsageError(f"tell expects X (n, {state.low.size}) and F (n, m), got {X.shape} and {F.shape}")
     if state.F is not None and F.shape[1] != state.F.shape[1]:
@@ -275,7 +336,7 @@ def nsga2_tell(state: NSGA2State, X, F) -> NSGA2State:
     if state.F is not None:
         X = np.vstack([state.X, X])
         F = np.vstack([state.F, F])
-    idx, rank, crowd = _distinct_survival(X, F, state.pop_size)
+    idx, rank, crowd = distinct_survival(X, F, state.pop_size)
     return NSGA2State(X=frozen(X[idx]), F=frozen(F[idx]), rank=frozen(rank, np.int64),
                       crowd=frozen(crowd), low=state.low, high=state.high, pop_size=state.pop_size,
                       generation=state.generation + 1, n_evals=state.n_evals + n_new, ops=state.ops)

@@ -38,7 +38,15 @@ import numpy as np
 
 from ..errors import DataError, UsageError
 from ..geometry import Camera, euler_to_matrix_batch
-from .kernels import HIDDEN_COST, PENALTY, finish_numba, population_numba, population_numba_v1
+from .kernels import (
+    HIDDEN_COST,
+    PENALTY,
+    finish_numba,
+    population_numba,
+    population_numba_v1,
+    pose_points_nb,
+    visible_nb,
+)
 
 N_POSE = 6
 KERNELS = ("numba", "numpy", "remap", "numba-v1")
@@ -208,7 +216,22 @@ def split(X: np.ndarray, n_params: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def pose_points(shapes: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """``s·R@x + [tx, ty, tz]``: shapes (n, 68, 3), P (n, 6) or (n, 7) -> world points (n, 68, 3)."""
+    """``s·R@x + [tx, ty, tz]``: shapes (n, 68, 3), P (n, 6) or (n, 7) -> world points (n, 68, 3).
+
+    Compiled, the same arithmetic in the same order as :func:`pose_points_reference` (bit for bit)."""
+    shapes = np.ascontiguousarray(shapes, dtype=np.float64)
+    P = np.ascontiguousarray(P, dtype=np.float64)
+    if shapes.ndim != 3 or shapes.shape[2] != 3 or P.ndim != 2 or len(P) != len(shapes) \
+            or P.shape[1] not in (N_POSE, N_POSE + 1):
+        raise UsageError(f"pose_points expects shapes (n, k, 3) and poses (n, 6 or 7), got {shapes.shape} "
+                         f"and {P.shape}")
+    out = np.empty_like(shapes)
+    pose_points_nb(shapes, P, out)
+    return out
+
+
+def pose_points_reference(shapes: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """:func:`pose_points` in numpy (the reference in tests)."""
     R = euler_to_matrix_batch(P[:, :3])
     world = np.einsum("nij,nkj->nki", R, shapes) * P[:, 5, None, None]
     world[..., 0] += P[:, 3, None]
@@ -222,11 +245,24 @@ def geometry(tables: KernelTables, X: np.ndarray, camera: Camera) -> tuple[np.nd
     """Landmarks and triangle visibility of a population in one camera.
 
     X: (n, n_C + 6 [+ 1]) -> (landmarks (n, 68, 2) pixels, tri_visible (n, n_tri) bool). A triangle is
-    visible when it faces the camera centre and all its corners are in front of the camera.
+    visible when it faces the camera centre and all its corners are in front of the camera. The
+    triangles' test is compiled, the same arithmetic as :func:`geometry_reference` (bit for bit).
     """
     C, P = split(X, tables.n_params)
     shapes = tables.shape_mean + np.tensordot(C, tables.shape_basis, axes=1)
     world = pose_points(shapes, P)
+    uv, depth = camera.project(world)
+    vis = np.empty((len(world), len(tables.triangles)), dtype=np.bool_)
+    visible_nb(world, np.ascontiguousarray(depth), tables.triangles,
+                np.ascontiguousarray(camera.center, dtype=np.float64), vis)
+    return uv, vis
+
+
+def geometry_reference(tables: KernelTables, X: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`geometry` in numpy (the reference in tests)."""
+    C, P = split(X, tables.n_params)
+    shapes = tables.shape_mean + np.tensordot(C, tables.shape_basis, axes=1)
+    world = pose_points_reference(shapes, P)
     uv, depth = camera.project(world)
     tri = tables.triangles
     a, b, c = world[:, tri[:, 0]], world[:, tri[:, 1]], world[:, tri[:, 2]]

@@ -36,12 +36,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from numba import njit
 from scipy.optimize import least_squares
 
-from ..errors import DataError
+from ..errors import DataError, UsageError
 from ..geometry import PIVOT_BEHIND_FACE, Camera, euler_to_matrix, nearest_point_to_lines
 
 N_POINTS = 68
+SOLVERS = ("numba", "scipy")
 JAW = tuple(range(17))  # the jaw contour: real-face landmarkers put it on the silhouette, not the 3D points
 
 
@@ -55,7 +57,9 @@ class MultiViewSettings:
     yaws_deg: the yaws the pose search starts from; max_nfev: evaluations per least-squares run;
     slant_from_deg, slant_gain: a camera seeing the face turned more than slant_from_deg from it has
     its landmark noise multiplied by 1 + slant_gain per further 30 degrees, in a second fit (two or
-    more cameras; slant_gain 0: one fit)."""
+    more cameras; slant_gain 0: one fit). solver: "numba" (the default) runs each least squares in
+    compiled code, the same algorithm as "scipy" (scipy's least_squares, method "trf", with the
+    analytic Jacobian; the reference), so both give the same start up to rounding."""
 
     noise: float = 0.02
     jaw_weight: float = 0.5
@@ -74,6 +78,11 @@ class MultiViewSettings:
     # which is too little to change the enrolment and tracking starts without measuring them too.
     slant_from_deg: float = 30.0
     slant_gain: float = 0.0
+    solver: str = "numba"
+
+    def __post_init__(self) -> None:
+        if self.solver not in SOLVERS:
+            raise UsageError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -305,28 +314,72 @@ def _slanted(views: list[_View], yaws: np.ndarray, settings: MultiViewSettings) 
     return out
 
 
+POSE_X_SCALE = (0.3, 0.3, 0.3, 0.02, 0.02, 0.1, 0.02)  # the least squares' variable scales of the pose
+
+
 def _fit_subset(problem: _Problem, settings: MultiViewSettings) -> tuple[np.ndarray, float]:
     """Least squares from each starting yaw on the pose alone (mean shape), then the best with C too.
     Returns (v (7 + n_C,), prior cost)."""
     centroid = _initial_position(problem.views, problem.mean)
     zeros = np.zeros(problem.n_c)
-    best = None
+    pose_scale = np.array(POSE_X_SCALE)
+    full_scale = np.concatenate([pose_scale, np.ones(problem.n_c)])
+    if settings.solver == "numba":
+        solve = _compiled_solver(problem, settings)
+    else:
+        def solve(v0, free, x_scale):
+            r = least_squares(problem.residuals, v0, jac=problem.jacobian, args=() if free else (zeros,),
+                              loss="soft_l1", f_scale=settings.f_scale, max_nfev=settings.max_nfev,
+                              x_scale=x_scale)
+            return r.x, float(r.cost)
+    best, best_cost, tried = None, np.inf, []
     for yaw in settings.yaws_deg:
         v0 = np.array([0.0, np.radians(yaw), 0.0, centroid[0], centroid[1], 0.0, centroid[2]])
-        r = least_squares(problem.residuals, v0, jac=problem.jacobian, args=(zeros,), loss="soft_l1",
-                          f_scale=settings.f_scale, max_nfev=settings.max_nfev,
-                          x_scale=[0.3, 0.3, 0.3, 0.02, 0.02, 0.1, 0.02])
-        if best is None or r.cost < best.cost:
-            best = r
-    v0 = np.concatenate([best.x, zeros])
-    r = least_squares(problem.residuals, v0, jac=problem.jacobian, loss="soft_l1", f_scale=settings.f_scale,
-                      max_nfev=settings.max_nfev,
-                      x_scale=np.concatenate([[0.3, 0.3, 0.3, 0.02, 0.02, 0.1, 0.02], np.ones(problem.n_c)]))
-    v = r.x
+        x, cost = solve(v0, False, pose_scale)
+        tried.append((x, cost))
+        if best is None or cost < best_cost:
+            best, best_cost = x, cost
+    if settings.solver == "numba" and ambiguous_start(tried, best, best_cost):
+        # two starting yaws reached different poses of the same cost (e.g. one rotation in two Euler
+        # forms near a profile): which wins is decided by rounding, so take scipy's decision
+        return _fit_subset(problem, replace(settings, solver="scipy"))
+    v, _ = solve(np.concatenate([best, zeros]), True, full_scale)
     s = float(np.exp(v[5]))
     prior = float(np.sum(v[7:] ** 2) + (np.log(s) / settings.scale_sigma) ** 2
                   + ((v[6] - _pivot_depth(v)) / settings.depth_sigma) ** 2)
     return v, prior
+
+
+def ambiguous_start(tried, best: np.ndarray, best_cost: float, rel: float = 1e-9,
+                    pose_tol: float = 0.01) -> bool:
+    """Whether another start's least squares (x, cost) in ``tried`` costs within ``rel`` of the best's
+    (a gap that the compiled and scipy's rounding, about 1e-13 of the cost, or a stop one iteration
+    earlier could turn round) but ended more than ``pose_tol`` away from it: another minimum, not the
+    same one reached from another side (those end within about 1e-4 of each other)."""
+    return any(abs(cost - best_cost) <= rel * max(abs(best_cost), 1.0)
+               and float(np.max(np.abs(x - best))) > pose_tol for x, cost in tried)
+
+
+def _compiled_solver(problem: _Problem, settings: MultiViewSettings):
+    """solve(v0, free, x_scale) -> (v, cost): :func:`_least_squares_nb` on the problem's views (free:
+    the appearance genes v[7:] are fitted too, else the mean shape)."""
+    views = problem.views
+    Ks = np.ascontiguousarray([np.asarray(v.camera.K, dtype=np.float64) for v in views])
+    Rs = np.ascontiguousarray([np.asarray(v.camera.R, dtype=np.float64) for v in views])
+    ts = np.ascontiguousarray([np.asarray(v.camera.t, dtype=np.float64) for v in views])
+    pts = np.ascontiguousarray([v.points for v in views], dtype=np.float64)
+    sqrtw = np.ascontiguousarray([np.sqrt(v.weights) for v in views], dtype=np.float64)
+    scales = np.array([v.scale for v in views], dtype=np.float64)
+    mean = np.ascontiguousarray(problem.mean, dtype=np.float64)
+    basis = np.ascontiguousarray(problem.basis, dtype=np.float64)
+    c_std = np.ascontiguousarray(problem.c_std, dtype=np.float64)
+
+    def solve(v0, free, x_scale):
+        return _least_squares_nb(np.asarray(v0, dtype=np.float64), bool(free), mean, basis, c_std, Ks, Rs, ts,
+                                 pts, sqrtw, scales, float(settings.scale_sigma), float(settings.depth_sigma),
+                                 float(PIVOT_BEHIND_FACE), np.asarray(x_scale, dtype=np.float64),
+                                 float(settings.f_scale), int(settings.max_nfev), 1e-8, 1e-8, 1e-8)
+    return solve
 
 
 def _result(problem: _Problem, v: np.ndarray, prior: float, all_views: list[_View],
@@ -389,6 +442,396 @@ def multiview_start(model, landmarks: Sequence[np.ndarray | None], cameras: Sequ
         best = replace(best, alternatives=tuple(replace(o, alternatives=()) for o in others))
     return best
 
+
+# --- the compiled least squares (MultiViewSettings.solver "numba") ---------------------------------------
+# The same problem as _Problem.residuals / _Problem.jacobian, and the same algorithm as scipy's
+# least_squares(method="trf", loss="soft_l1", tr_solver="exact") on an unbounded problem with an array
+# x_scale (the trust region reflective method reduces there to a Levenberg-Marquardt trust region solved
+# through one SVD per Jacobian, More's algorithm), step for step in compiled code, so that the two differ
+# only by rounding. The problems are small (a few hundred residuals, 7 to 7 + n_C unknowns): most of
+# scipy's time is its Python and small-array work around the arithmetic.
+
+_EPS = float(np.finfo(np.float64).eps)
+
+
+@njit(cache=True)
+def _norm(x):  # pragma: no cover
+    """The 2-norm as numpy's norm of a real vector takes it: sqrt(x . x)."""
+    return np.sqrt(np.dot(x, x))
+
+
+@njit(cache=True)
+def _all_finite(x):  # pragma: no cover
+    for v in x:
+        if not np.isfinite(v):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _in_camera(Rc, t, world, p):  # pragma: no cover
+    """World point ``p`` of ``world`` in the camera's frame (x, y, z)."""
+    x = Rc[0, 0] * world[p, 0] + Rc[0, 1] * world[p, 1] + Rc[0, 2] * world[p, 2] + t[0]
+    y = Rc[1, 0] * world[p, 0] + Rc[1, 1] * world[p, 1] + Rc[1, 2] * world[p, 2] + t[1]
+    z = Rc[2, 0] * world[p, 0] + Rc[2, 1] * world[p, 1] + Rc[2, 2] * world[p, 2] + t[2]
+    return x, y, z
+
+
+@njit(cache=True)
+def _mat3(a00, a01, a02, a10, a11, a12, a20, a21, a22):  # pragma: no cover
+    out = np.empty((3, 3))
+    out[0, 0], out[0, 1], out[0, 2] = a00, a01, a02
+    out[1, 0], out[1, 1], out[1, 2] = a10, a11, a12
+    out[2, 0], out[2, 1], out[2, 2] = a20, a21, a22
+    return out
+
+
+@njit(cache=True)
+def _rotations(a, b, c):  # pragma: no cover
+    """R = Rz(c) @ Ry(b) @ Rx(a) (``euler_to_matrix``) and its three partial derivatives, each (3, 3),
+    written out."""
+    cp, sp, cy, sy, cr, sr = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    R = _mat3(cr * cy, cr * sy * sp - sr * cp, cr * sy * cp + sr * sp,
+              sr * cy, sr * sy * sp + cr * cp, sr * sy * cp - cr * sp,
+              -sy, cy * sp, cy * cp)
+    d_pitch = _mat3(0.0, cr * sy * cp + sr * sp, -cr * sy * sp + sr * cp,
+                    0.0, sr * sy * cp - cr * sp, -sr * sy * sp - cr * cp,
+                    0.0, cy * cp, -cy * sp)
+    d_yaw = _mat3(-cr * sy, cr * cy * sp, cr * cy * cp,
+                  -sr * sy, sr * cy * sp, sr * cy * cp,
+                  -cy, -sy * sp, -sy * cp)
+    d_roll = _mat3(-sr * cy, -sr * sy * sp - cr * cp, -sr * sy * cp + cr * sp,
+                   cr * cy, cr * sy * sp - sr * cp, cr * sy * cp + sr * sp,
+                   0.0, 0.0, 0.0)
+    return R, d_pitch, d_yaw, d_roll
+
+
+@njit(cache=True)
+def _shape_world(v, free, mean, basis, c_std):  # pragma: no cover
+    """(shape (n_pts, 3), world (n_pts, 3), s, R) at v; the appearance from v[7:] when ``free``."""
+    n_pts = mean.shape[0]
+    shape = np.zeros((n_pts, 3))
+    if free:
+        for c in range(basis.shape[0]):
+            cc = v[7 + c] * c_std[c]
+            for p in range(n_pts):
+                for k in range(3):
+                    shape[p, k] += cc * basis[c, p, k]
+    for p in range(n_pts):
+        for k in range(3):
+            shape[p, k] += mean[p, k]
+    R, _, _, _ = _rotations(v[0], v[1], v[2])
+    s = np.exp(v[5])
+    world = np.empty((n_pts, 3))
+    for p in range(n_pts):
+        for i in range(3):
+            world[p, i] = s * shape[p, 0] * R[i, 0] + s * shape[p, 1] * R[i, 1] + s * shape[p, 2] * R[i, 2]
+        world[p, 0] += v[3]
+        world[p, 1] += v[4]
+        world[p, 2] += v[6]
+    return shape, world, s, R
+
+
+@njit(cache=True)
+def _residuals_nb(v, free, mean, basis, c_std, Ks, Rs, ts, pts, sqrtw, scales, scale_sigma, depth_sigma,
+                  pivot):  # pragma: no cover
+    """The residuals (n_views·2·n_pts + 2 [+ n_C],) of :meth:`_Problem.residuals`; sqrtw: (n_views, n_pts)
+    the points' square-rooted weights; scales: (n_views,) the views' pixel length of 1σ."""
+    n_pts = mean.shape[0]
+    n_v = Ks.shape[0]
+    n_c = basis.shape[0]
+    shape, world, s, R = _shape_world(v, free, mean, basis, c_std)
+    out = np.empty(n_v * 2 * n_pts + 2 + (n_c if free else 0))
+    r = 0
+    for k in range(n_v):
+        K, Rc, t = Ks[k], Rs[k], ts[k]
+        for p in range(n_pts):
+            x, y, z = _in_camera(Rc, t, world, p)
+            if z > 1e-6:
+                u = K[0, 0] * x / z + K[0, 1] * y / z + K[0, 2]
+                w = K[1, 1] * y / z + K[1, 2]
+                out[r] = (u - pts[k, p, 0]) / scales[k] * sqrtw[k, p]
+                out[r + 1] = (w - pts[k, p, 1]) / scales[k] * sqrtw[k, p]
+            else:  # behind the camera: as bad as it gets
+                out[r] = 1e3
+                out[r + 1] = 1e3
+            r += 2
+    out[r] = np.log(s) / scale_sigma
+    out[r + 1] = (v[6] - pivot * np.cos(v[1]) * np.cos(v[0])) / depth_sigma
+    r += 2
+    if free:
+        for c in range(n_c):
+            out[r + c] = v[7 + c]
+    return out
+
+
+@njit(cache=True)
+def _jacobian_nb(v, free, mean, basis, c_std, Ks, Rs, ts, pts, sqrtw, scales, scale_sigma, depth_sigma,
+                 pivot):  # pragma: no cover
+    """The residuals' derivatives in v, (n_residuals, v.size), as :meth:`_Problem.jacobian`."""
+    n_pts = mean.shape[0]
+    n_v = Ks.shape[0]
+    n_c = basis.shape[0]
+    n_var = v.size
+    shape, world, s, R = _shape_world(v, free, mean, basis, c_std)
+    _, d0, d1, d2 = _rotations(v[0], v[1], v[2])
+    dw = np.zeros((n_pts, 3, n_var))
+    for p in range(n_pts):
+        for i in range(3):
+            dw[p, i, 0] = s * (shape[p, 0] * d0[i, 0] + shape[p, 1] * d0[i, 1] + shape[p, 2] * d0[i, 2])
+            dw[p, i, 1] = s * (shape[p, 0] * d1[i, 0] + shape[p, 1] * d1[i, 1] + shape[p, 2] * d1[i, 2])
+            dw[p, i, 2] = s * (shape[p, 0] * d2[i, 0] + shape[p, 1] * d2[i, 1] + shape[p, 2] * d2[i, 2])
+            dw[p, i, 5] = world[p, i] - (v[3] if i == 0 else (v[4] if i == 1 else v[6]))
+        dw[p, 0, 3] = 1.0
+        dw[p, 1, 4] = 1.0
+        dw[p, 2, 6] = 1.0
+    if free:
+        for c in range(n_c):
+            sc = s * c_std[c]
+            for p in range(n_pts):
+                for i in range(3):
+                    dw[p, i, 7 + c] = sc * (basis[c, p, 0] * R[i, 0] + basis[c, p, 1] * R[i, 1]
+                                            + basis[c, p, 2] * R[i, 2])
+    n_rows = n_v * 2 * n_pts + 2 + (n_c if free else 0)
+    J = np.zeros((n_rows, n_var))
+    gw = np.empty((2, 3))
+    r = 0
+    for k in range(n_v):
+        K, Rc, t = Ks[k], Rs[k], ts[k]
+        for p in range(n_pts):
+            x, y, z = _in_camera(Rc, t, world, p)
+            if z > 1e-6:  # else a constant residual: zero rows
+                g00, g01, g02 = K[0, 0] / z, K[0, 1] / z, -(K[0, 0] * x + K[0, 1] * y) / z ** 2
+                g11, g12 = K[1, 1] / z, -K[1, 1] * y / z ** 2
+                for i in range(3):
+                    gw[0, i] = g00 * Rc[0, i] + g01 * Rc[1, i] + g02 * Rc[2, i]
+                    gw[1, i] = g11 * Rc[1, i] + g12 * Rc[2, i]
+                f = sqrtw[k, p] / scales[k]
+                for a in range(2):
+                    for j in range(n_var):
+                        J[r + a, j] = (gw[a, 0] * dw[p, 0, j] + gw[a, 1] * dw[p, 1, j]
+                                       + gw[a, 2] * dw[p, 2, j]) * f
+            r += 2
+    J[r, 5] = 1.0 / scale_sigma
+    J[r + 1, 0] = pivot * np.cos(v[1]) * np.sin(v[0]) / depth_sigma
+    J[r + 1, 1] = pivot * np.sin(v[1]) * np.cos(v[0]) / depth_sigma
+    J[r + 1, 6] = 1.0 / depth_sigma
+    r += 2
+    if free:
+        for c in range(n_c):
+            J[r + c, 7 + c] = 1.0
+    return J
+
+
+@njit(cache=True)
+def _soft_l1_scaled(f, J, f_scale):  # pragma: no cover
+    """The soft-L1 cost of f and, in place, the residuals and Jacobian scaled for the loss (scipy's
+    ``scale_for_robust_loss_function``)."""
+    m = f.size
+    c2 = f_scale ** 2
+    cost = 0.0
+    for i in range(m):
+        z = (f[i] / f_scale) ** 2
+        t = 1.0 + z
+        cost += 2.0 * (t ** 0.5 - 1.0) * c2
+        rho1 = t ** -0.5
+        rho2 = -0.5 * t ** -1.5 / c2
+        js = rho1 + 2.0 * rho2 * f[i] ** 2
+        if js < _EPS:
+            js = _EPS
+        js = js ** 0.5
+        f[i] *= rho1 / js
+        for j in range(J.shape[1]):
+            J[i, j] *= js
+    return 0.5 * cost
+
+
+@njit(cache=True)
+def _soft_l1_cost(f, f_scale):  # pragma: no cover
+    total = 0.0
+    for i in range(f.size):
+        total += 2.0 * ((1.0 + (f[i] / f_scale) ** 2) ** 0.5 - 1.0)
+    return 0.5 * f_scale ** 2 * total
+
+
+@njit(cache=True)
+def _trust_region_step(n, m, uf, s, VT, Delta, initial_alpha):  # pragma: no cover
+    """scipy's ``solve_lsq_trust_region`` (More's method on one SVD, VT the right singular vectors as
+    rows): (step, alpha)."""
+    suf = np.empty(n)
+    for i in range(n):
+        suf[i] = s[i] * uf[i]
+    full_rank = False
+    if m >= n:
+        full_rank = s[n - 1] > _EPS * m * s[0]
+    p = np.empty(n)
+    if full_rank:
+        _combine(VT, uf, s, 0.0, False, p)
+        for i in range(n):
+            p[i] = -p[i]
+        if _norm(p) <= Delta:
+            return p, 0.0
+    alpha_upper = _norm(suf) / Delta
+    if full_rank:
+        phi, phi_prime = _phi(suf, s, 0.0, Delta)
+        alpha_lower = -phi / phi_prime
+    else:
+        alpha_lower = 0.0
+    if not full_rank and initial_alpha == 0:
+        alpha = max(0.001 * alpha_upper, (alpha_lower * alpha_upper) ** 0.5)
+    else:
+        alpha = initial_alpha
+    for _ in range(10):
+        if alpha < alpha_lower or alpha > alpha_upper:
+            alpha = max(0.001 * alpha_upper, (alpha_lower * alpha_upper) ** 0.5)
+        phi, phi_prime = _phi(suf, s, alpha, Delta)
+        if phi < 0:
+            alpha_upper = alpha
+        ratio = phi / phi_prime
+        alpha_lower = max(alpha_lower, alpha - ratio)
+        alpha -= (phi + Delta) * ratio / Delta
+        if np.abs(phi) < 0.01 * Delta:
+            break
+    _combine(VT, suf, s, alpha, True, p)
+    scale = -Delta / _norm(p)
+    for i in range(n):
+        p[i] *= scale
+    return p, alpha
+
+
+@njit(cache=True)
+def _phi(suf, s, alpha, Delta):  # pragma: no cover
+    """More's function of alpha (the regularised step's norm minus Delta) and its derivative."""
+    q = np.empty(suf.size)
+    acc = 0.0
+    for i in range(suf.size):
+        denom = s[i] ** 2 + alpha
+        q[i] = suf[i] / denom
+        acc += suf[i] ** 2 / denom ** 3
+    p_norm = _norm(q)
+    return p_norm - Delta, -acc / p_norm
+
+
+@njit(cache=True)
+def _combine(VT, u, s, alpha, damped, out):  # pragma: no cover
+    """out = V @ (u / s) (damped: V @ (u / (s² + alpha))), V = VT.T."""
+    n = out.size
+    w = np.empty(n)
+    for i in range(n):
+        w[i] = u[i] / (s[i] ** 2 + alpha) if damped else u[i] / s[i]
+    for j in range(n):
+        acc = 0.0
+        for i in range(n):
+            acc += VT[i, j] * w[i]
+        out[j] = acc
+
+
+@njit(cache=True)
+def _at_times(A, x, out):  # pragma: no cover
+    """out = A.T @ x."""
+    out[:] = 0.0
+    for i in range(A.shape[0]):
+        xi = x[i]
+        for j in range(A.shape[1]):
+            out[j] += A[i, j] * xi
+
+
+@njit(cache=True)
+def _least_squares_nb(x0, free, mean, basis, c_std, Ks, Rs, ts, pts, sqrtw, scales, scale_sigma, depth_sigma,
+                      pivot, x_scale, f_scale, max_nfev, ftol, xtol, gtol):  # pragma: no cover
+    """Soft-L1 least squares of the residuals from x0, as scipy's unbounded "trf" with tr_solver "exact"
+    and an array x_scale: (x, cost)."""
+    args = (free, mean, basis, c_std, Ks, Rs, ts, pts, sqrtw, scales, scale_sigma, depth_sigma, pivot)
+    x = x0.copy()
+    n = x.size
+    f = _residuals_nb(x, *args)
+    J = _jacobian_nb(x, *args)
+    m = f.size
+    nfev = 1
+    cost = _soft_l1_scaled(f, J, f_scale)
+    g = np.empty(n)
+    _at_times(J, f, g)
+    scale = x_scale
+    xs = np.empty(n)
+    for i in range(n):
+        xs[i] = x0[i] * (1.0 / scale[i])
+    Delta = _norm(xs)
+    if Delta == 0:
+        Delta = 1.0
+    alpha = 0.0
+    status = 0
+    J_h = np.empty((m, n))
+    g_h = np.empty(n)
+    uf = np.empty(n)
+    Js = np.empty(m)
+    step = np.empty(n)
+    while True:
+        g_norm = 0.0
+        for i in range(n):
+            g_norm = max(g_norm, abs(g[i]))
+        if g_norm < gtol:
+            status = 1
+        if status != 0 or nfev == max_nfev:
+            break
+        for r in range(m):
+            for i in range(n):
+                J_h[r, i] = J[r, i] * scale[i]
+        for i in range(n):
+            g_h[i] = scale[i] * g[i]
+        U, sv, VT = np.linalg.svd(J_h, full_matrices=False)
+        _at_times(U, f, uf)
+        actual_reduction = -1.0
+        x_new = x
+        f_new = f
+        cost_new = cost
+        while actual_reduction <= 0 and nfev < max_nfev:
+            step_h, alpha = _trust_region_step(n, m, uf, sv, VT, Delta, alpha)
+            for r in range(m):
+                acc = 0.0
+                for i in range(n):
+                    acc += J_h[r, i] * step_h[i]
+                Js[r] = acc
+            predicted_reduction = -(0.5 * np.dot(Js, Js) + np.dot(step_h, g_h))
+            x_new = np.empty(n)
+            for i in range(n):
+                step[i] = scale[i] * step_h[i]
+                x_new[i] = x[i] + step[i]
+            f_new = _residuals_nb(x_new, *args)
+            nfev += 1
+            step_h_norm = _norm(step_h)
+            if not _all_finite(f_new):
+                Delta = 0.25 * step_h_norm
+                continue
+            cost_new = _soft_l1_cost(f_new, f_scale)
+            actual_reduction = cost - cost_new
+            # the trust region's radius from the step's quality (scipy's update_tr_radius)
+            if predicted_reduction > 0:
+                ratio = actual_reduction / predicted_reduction
+            elif predicted_reduction == actual_reduction == 0:
+                ratio = 1.0
+            else:
+                ratio = 0.0
+            Delta_new = Delta
+            if ratio < 0.25:
+                Delta_new = 0.25 * step_h_norm
+            elif ratio > 0.75 and step_h_norm > 0.95 * Delta:
+                Delta_new = Delta * 2.0
+            # termination (scipy's check_termination)
+            ftol_ok = actual_reduction < ftol * cost and ratio > 0.25
+            xtol_ok = _norm(step) < xtol * (xtol + _norm(x))
+            if ftol_ok or xtol_ok:
+                status = 2 if not xtol_ok else (4 if ftol_ok else 3)
+                break
+            alpha *= Delta / Delta_new
+            Delta = Delta_new
+        if actual_reduction > 0:
+            x = x_new
+            f = f_new
+            cost = cost_new
+            J = _jacobian_nb(x, *args)
+            _soft_l1_scaled(f, J, f_scale)
+            _at_times(J, f, g)
+    return x, cost
 
 def landmarks_per_camera(images: Sequence[np.ndarray], localiser) -> list[np.ndarray | None]:
     """Each image's best face by a localiser (see :class:`facecast.locate.base.Localiser`): its (68, 2)
