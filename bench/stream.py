@@ -6,6 +6,14 @@ liveliness token and profile queryable, publishing Frames at the camera rate. Th
 its real loop (`facecast renderer`'s run_renderer: drawing as frames come due, the adaptive
 playout delay, one pass per step into a grid of tiles). Fitting is not part of this measurement
 (`facecast bench fit` measures it); the players replay seeded appearance vectors.
+
+Beside the totals it reports each player's worst (``fps_per_player_min``, ``delivered_min``,
+``player_p99_ms_max``), the p99 of the first second (players' first frames) apart from the rest,
+the publishers' own timing (how late their ticks began, how long a tick's puts took: a capture
+time is stamped at the put, so a late tick is not latency, but a busy publisher takes CPU), and
+with ``--trace`` where the renderer's time went (services.renderer.trace: its steps, passes and
+waits, the garbage collector's pauses, and each late frame's latency split into transit,
+queueing and drawing).
 """
 
 from __future__ import annotations
@@ -70,9 +78,11 @@ def bench_profile(player: str, n_aus: int, rng: np.random.Generator):
 
 
 def _players_main(endpoint: str, session: str, k: int, n_aus: int, rate: float, seconds: float,
-                  ready, go, seed: int, sent=None, options=None) -> None:
+                  ready, go, seed: int, sent=None, options=None, ticks=None) -> None:
     """Child process: k players publishing for ``seconds`` at ``rate`` Hz; ``sent`` (a shared
-    counter, optional) counts the frames put; ``options``: their ZenohBus options."""
+    counter, optional) counts the frames put; ``options``: their ZenohBus options; ``ticks`` (a
+    shared array of doubles, optional): per tick, how late it began against its schedule and how
+    long its k puts took (s), two values a tick while there is room."""
     from protocol.codec import encode_frame, encode_profile
     from protocol.keys import frame_key, online_key, profile_key
     from protocol.messages import Frame
@@ -95,11 +105,14 @@ def _players_main(endpoint: str, session: str, k: int, n_aus: int, rate: float, 
     n = 0
     c = np.zeros((k, N_APPEARANCE))
     while time.monotonic() - start < seconds:
+        began = time.monotonic()
         c = 0.9 * c + 0.3 * rng.normal(size=c.shape)
         for j, (name, bus, ranges) in enumerate(players):
             frame = Frame(seq=n, capture_time=time.time(), pose=np.zeros(6) + [0, 0, 0, 0, 0, 1],
                           appearance=np.clip(c[j], -3, 3), fit_error=0.1)
             bus.put(frame_key(session, name), encode_frame(frame, ranges))
+        if ticks is not None and 2 * n + 1 < len(ticks):
+            ticks[2 * n], ticks[2 * n + 1] = began - (start + n / rate), time.monotonic() - began
         n += 1
         if sent is not None:
             sent.value = n * k
@@ -124,6 +137,7 @@ class World:
     go: object
     sent: object
     routers: tuple = ()
+    ticks: object = None
 
 
 def _router_processes(routers: int) -> list:
@@ -169,11 +183,14 @@ def start_world(k: int, rate: float, seconds: float, seed: int, routers: int = 1
     avatar = studio_avatar()
     ctx = mp.get_context("spawn")
     ready, go, sent = ctx.Event(), ctx.Event(), ctx.Value("l", 0)
+    ticks = ctx.Array("d", 2 * (int(seconds * rate) + 2), lock=False)
+    for i in range(len(ticks)):
+        ticks[i] = np.nan
     child = ctx.Process(target=_players_main, args=(chain[0].endpoint, "bench", k,
                                                     avatar.vertex_map.n_params, rate, seconds, ready,
-                                                    go, seed, sent, options), daemon=True)
+                                                    go, seed, sent, options, ticks), daemon=True)
     child.start()
-    world = World(chain[-1].endpoint, avatar, chain[0], child, go, sent, tuple(chain))
+    world = World(chain[-1].endpoint, avatar, chain[0], child, go, sent, tuple(chain), ticks)
     if not ready.wait(60):
         stop_world(world)
         raise UsageError("the benchmark's players did not start")
@@ -188,10 +205,10 @@ def stop_world(world: World) -> None:
         router.close(10)
 
 
-def renderer_service(world: World, size: tuple[int, int], playout=None, keep_newest=None):
+def renderer_service(world: World, size: tuple[int, int], playout=None, keep_newest=None, trace=None):
     """A context manager yielding a RendererService on its own session in ``world``, drawing
     into tiles of ``size``; ``playout``: its PlayoutConfig (default: no delay); keep_newest: as
-    RendererConfig's."""
+    RendererConfig's; trace: a LoopTrace to record the loop in (services.renderer.trace)."""
     import contextlib
 
     from services.renderer.grid import GridDrawer
@@ -210,7 +227,7 @@ def renderer_service(world: World, size: tuple[int, int], playout=None, keep_new
             drawer.warm(world.avatar)
             service = RendererService(bus, RendererConfig(session="bench", playout=playout,
                                                           keep_newest=keep_newest),
-                                      {"cartoon": world.avatar}, drawer)
+                                      {"cartoon": world.avatar}, drawer, trace=trace)
             try:
                 yield service
             finally:
@@ -259,18 +276,49 @@ def _percentile(values, q):
     return float(np.percentile(values, q)) if len(values) else None
 
 
+def _ticks_figures(ticks) -> dict:
+    """The publishers' own timing: how late their ticks began against the schedule and how long
+    a tick's puts took (ms), from the shared array ``_players_main`` fills."""
+    a = np.frombuffer(ticks, dtype=np.float64).reshape(-1, 2) if ticks is not None else np.zeros((0, 2))
+    a = a[~np.isnan(a[:, 0])] * 1000.0
+    if not len(a):
+        return {}
+    return {"publisher_tick_late_ms_p50": _percentile(a[:, 0], 50),
+            "publisher_tick_late_ms_p99": _percentile(a[:, 0], 99),
+            "publisher_tick_late_ms_max": float(a[:, 0].max()),
+            "publisher_burst_ms_p50": _percentile(a[:, 1], 50),
+            "publisher_burst_ms_p99": _percentile(a[:, 1], 99)}
+
+
+def _split_figures(timeline) -> dict:
+    """Each first drawing's latency in three parts (ms): transit (capture -> the renderer's
+    network callback took it), queued (-> its drawing pass began) and drawing (its pass)."""
+    if not timeline:
+        return {}
+    f = np.asarray(timeline, dtype=np.float64) * 1000.0
+    out = {}
+    for name, part in (("transit", f[:, 1] - f[:, 0]), ("queued", f[:, 2] - f[:, 1]),
+                       ("drawing", f[:, 3] - f[:, 2])):
+        out[f"{name}_ms_p50"], out[f"{name}_ms_p99"] = _percentile(part, 50), _percentile(part, 99)
+    return out
+
+
 def _run_players(k: int, seconds: float, rate: float, size: tuple[int, int], seed: int,
-                 routers: int = 1, options: dict | None = None) -> dict:
+                 routers: int = 1, options: dict | None = None, trace: bool = False) -> dict:
     import os
     import threading
 
     from services.renderer.main import RunOptions, run_renderer
     from services.renderer.playout import PlayoutConfig
+    from services.renderer.trace import LoopTrace
 
     world = start_world(k, rate, seconds, seed, routers, router_processes=True, options=options)
     passes: list[int] = []
     latencies: dict[str, list[float]] = {}
     first_seen: set[tuple[str, int]] = set()
+    timeline: list[tuple[float, float, float, float]] = []  # (capture, arrived, started, drawn)
+    captured: list[tuple[float, float]] = []  # (capture time, latency) of each frame drawn
+    loop_trace = LoopTrace() if trace else None
 
     def on_pass(drawn) -> None:
         passes.append(len(drawn))
@@ -278,9 +326,13 @@ def _run_players(k: int, seconds: float, rate: float, size: tuple[int, int], see
             if (d.player, d.seq) not in first_seen:
                 first_seen.add((d.player, d.seq))
                 latencies.setdefault(d.player, []).append(d.drawn_at - d.capture_time)
+                captured.append((d.capture_time, d.drawn_at - d.capture_time))
+                if d.arrived_at is not None:
+                    timeline.append((d.capture_time, d.arrived_at, d.started_at, d.drawn_at))
 
     try:
-        with renderer_service(world, size, PlayoutConfig(delay=0.02, adaptive=True), 3) as service:
+        with renderer_service(world, size, PlayoutConfig(delay=0.02, adaptive=True), 3,
+                              loop_trace) as service:
             deadline = time.monotonic() + 60
             while sum(p.profile is not None for p in service.players.values()) < k:
                 if time.monotonic() > deadline:
@@ -291,9 +343,15 @@ def _run_players(k: int, seconds: float, rate: float, size: tuple[int, int], see
             world.go.set()
             others0 = _cpu_of(pids)
             cpu0, wall0 = time.process_time(), time.monotonic()
+            if loop_trace is not None:
+                loop_trace.watch_gc()
             # the players stay 0.3 s after their last frame: their figures are taken before they go
-            stats = run_renderer(service, RunOptions(duration=seconds + 0.2), threading.Event(),
-                                 on_pass=on_pass)
+            try:
+                stats = run_renderer(service, RunOptions(duration=seconds + 0.2), threading.Event(),
+                                     on_pass=on_pass)
+            finally:
+                if loop_trace is not None:
+                    loop_trace.unwatch_gc()
             cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
             others1 = _cpu_of(pids)
     finally:
@@ -309,12 +367,20 @@ def _run_players(k: int, seconds: float, rate: float, size: tuple[int, int], see
             "delay_ms": entry.get("delay_ms"), "jitter_ms": entry.get("jitter_ms"),
             "late_share": entry.get("late_share")}
     every = np.concatenate([np.array(v) for v in latencies.values()]) * 1000.0 if latencies else np.array([])
+    # the first second (players' first frames, the playout learning each player) apart from the rest
+    flat = np.array(captured).reshape(-1, 2)
+    later = flat[flat[:, 0] >= flat[:, 0].min() + 1.0, 1] * 1000.0 if len(flat) else np.array([])
+    first = flat[flat[:, 0] < flat[:, 0].min() + 1.0, 1] * 1000.0 if len(flat) else np.array([])
     fps = [v["fps"] for v in per_player.values()]
     delivered = [v["delivered"] for v in per_player.values()]
     delays = [v["delay_ms"] for v in per_player.values() if v["delay_ms"] is not None]
+    p99s = [v["latency_ms_p99"] for v in per_player.values() if v["latency_ms_p99"] is not None]
     return {"players": k, "routers": routers,
             "bytes_per_frame": frame_bytes(world.avatar.vertex_map.n_params),
             "latency_ms_p50": _percentile(every, 50), "latency_ms_p99": _percentile(every, 99),
+            "latency_ms_p99_first_second": _percentile(first, 99),
+            "latency_ms_p99_after_first_second": _percentile(later, 99),
+            "latency_ms_max": float(every.max()) if len(every) else None,
             "fps_per_player_median": float(np.median(fps)) if fps else 0.0,
             "fps_per_player_min": float(np.min(fps)) if fps else 0.0,
             "fps_total": float(sum(fps)), "players_drawn": len(latencies),
@@ -330,6 +396,8 @@ def _run_players(k: int, seconds: float, rate: float, size: tuple[int, int], see
             # second what it had
             "renderer_cpu_ms_per_frame": 1000.0 * cpu / max(len(every), 1),
             "renderer_cpu_cores": cpu / wall, "passes": len(passes),
+            # tiles drawn again without a new frame (moving between frames, extrapolating, fading)
+            "redraws": int(sum(passes)) - len(every),
             # the publishing players' and the routers' CPU over the same time, per frame sent:
             # with the renderer's, what 64 players at 25 Hz ask of one machine
             **{f"{name}_cpu_ms_per_frame_sent": (None if others0[name] is None or others1[name] is None
@@ -339,20 +407,27 @@ def _run_players(k: int, seconds: float, rate: float, size: tuple[int, int], see
             "tiles_per_pass_median": float(np.median(passes)) if passes else 0.0,
             "machine_load_1min": float(os.getloadavg()[0]),
             "inbox_dropped": stats["inbox"]["dropped"], "rejected": stats["rejected"],
+            # each player's own p99, the worst of them: a tail all players share is the renderer's
+            "player_p99_ms_min": min(p99s) if p99s else None,
+            "player_p99_ms_max": max(p99s) if p99s else None,
+            **_ticks_figures(world.ticks),
+            **_split_figures(timeline),
+            **({"trace": loop_trace.summary(timeline)} if loop_trace is not None else {}),
             "per_player": per_player}
 
 
 def run_stream(counts: list[int], seconds: float, rate: float, size: tuple[int, int], seed: int,
-               routers: tuple[int, ...] = (1,), options: dict | None = None) -> dict:
+               routers: tuple[int, ...] = (1,), options: dict | None = None, trace: bool = False) -> dict:
     """One run per router count and player count, each line printed as it is done; -> the
     figures: "by_players" for the first router count, "by_routers" for all of them.
-    ``options``: the players' ZenohBus options (express, ...)."""
+    ``options``: the players' ZenohBus options (express, ...); ``trace``: record the renderer's
+    loop and say where the late frames' time went (the "trace" figures, LoopTrace.summary)."""
     results = {"tile_size": list(size), "rate_hz": rate, "seconds": seconds,
                "options": dict(options or {}), "by_routers": {}}
     for r in routers:
         by_players = {}
         for k in counts:
-            by_players[str(k)] = figures = _run_players(k, seconds, rate, size, seed, r, options)
+            by_players[str(k)] = figures = _run_players(k, seconds, rate, size, seed, r, options, trace)
             brief = {key: v for key, v in figures.items() if key != "per_player"}
             print(f"{r} router(s), {k} player(s): {json.dumps(brief)}", flush=True)
         results["by_routers"][str(r)] = {"by_players": by_players}
@@ -371,6 +446,9 @@ def stream(parser):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--express", action="store_true",
                         help="players publish with zenoh's express flag, as the services did before")
+    parser.add_argument("--trace", action="store_true",
+                        help="record the renderer's loop (steps, waits, GC pauses) and report where "
+                             "the late frames' time went")
 
     def run(args) -> int:
         try:
@@ -385,7 +463,7 @@ def stream(parser):
         if any(r < 1 or r > 4 for r in routers):
             raise UsageError("router counts must be 1..4")
         emit(run_stream(counts, args.seconds, args.rate, size, args.seed, routers,
-                        {"express": True} if args.express else None), args.json)
+                        {"express": True} if args.express else None, args.trace), args.json)
         return 0
 
     return run

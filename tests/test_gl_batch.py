@@ -217,3 +217,61 @@ def test_grid_drawer_quadric_lod_has_fewer_triangles_and_a_smaller_error_than_cl
         assert q_faces < 0.8 * c_faces and q_err < c_err, (name, found)
     with pytest.raises(RenderError):
         GridDrawer(160, 120, lod_method="random")
+
+
+def test_drawing_without_pythons_lock_gives_the_same_pictures():
+    from bench.stream import studio_avatar
+    from facecast.gl.batch import gl_draw, gl_finish
+    from services.renderer.draw import AvatarDrawer
+    from services.renderer.grid import GridDrawer
+
+    # the GL library's draw call and glFinish, through ctypes, reach the renderer's context
+    assert gl_finish() is not None and gl_draw() is not None and TileRenderer().release_gil
+    avatar = studio_avatar()
+    n = avatar.vertex_map.n_params
+    rng = np.random.default_rng(7)
+    items = [(f"p{i}", avatar, rng.uniform(0, 1, n), np.array([0.1 * i, -0.2, 0.0, 0.0, 0.0, 1.0]))
+             for i in range(6)]
+    single = AvatarDrawer(80, 60)
+    before = single.draw(avatar, items[0][2], items[0][3])
+    pictures = {}
+    for release in (True, False):
+        grid = GridDrawer(80, 60)
+        grid.warm(avatar)
+        grid._tiles.release_gil = release
+        pictures[release] = {k: v.copy() for k, v in grid.draw_players(items).items()}
+        meshes, submit, read = grid.last_parts
+        assert min(meshes, submit, read) >= 0 and read > 0
+    # the GL state the draw calls through ctypes leave does not change moderngl's own drawing
+    assert np.array_equal(single.draw(avatar, items[0][2], items[0][3]), before)
+    assert pictures[True].keys() == pictures[False].keys()
+    for k in pictures[True]:
+        assert np.array_equal(pictures[True][k], pictures[False][k])
+        assert pictures[True][k].std() > 1  # a head was drawn, not just the background
+
+
+def test_players_placed_on_joining_are_drawn_as_those_placed_by_their_first_frame():
+    from bench.stream import studio_avatar
+    from services.renderer.grid import GridDrawer
+
+    avatar = studio_avatar()
+    n = avatar.vertex_map.n_params
+    rng = np.random.default_rng(8)
+    items = [(f"p{i}", avatar, rng.uniform(0, 1, n), np.array([0.0, 0.1 * i, 0.0, 0.0, 0.0, 1.0]))
+             for i in range(5)]
+    early, late, ref = GridDrawer(80, 60), GridDrawer(80, 60), GridDrawer(80, 60)
+    for g in (early, late, ref):
+        g.warm(avatar)
+    for player, *_ in items:   # they join: the page grows to 16 tiles before their frames come
+        early.place(player)
+    assert early.page_size() == (4 * 80, 4 * 60)
+    assert set(early.draw_players(items[:1])) == set(late.draw_players(items[:1])) == {"p0"}
+    a, b = early.draw_players(items[1:]), late.draw_players(items[1:])
+    assert set(a) == {p for p, *_ in items[1:]}   # only the new frames, the page was ready
+    assert set(b) == {p for p, *_ in items}       # the page grew in this pass: all drawn again
+    # a pass of the same players on a page that had grown already draws the same pixels
+    ref.draw_players(items)
+    r = ref.draw_players(items[1:])
+    for p in a:
+        assert np.array_equal(a[p], r[p]) and a[p].std() > 1
+    assert early.layout() == late.layout() == ref.layout()

@@ -92,6 +92,37 @@ def test_a_faded_player_rests():
     assert service.next_wake() > time.time() + 0.5  # and nothing is due
 
 
+def test_frames_that_come_before_the_profile_are_held_and_shown_once_it_comes():
+    """A joining player's first frames often beat its profile: they are held (the newest few) and
+    reach the playout buffer in the step its profile comes, not dropped."""
+    from services.renderer.service import HELD_BEFORE_PROFILE
+
+    config = RendererConfig(session="s", playout=PlayoutConfig(delay=0.0, max_extrapolation=0.0,
+                                                               fade=1000.0),
+                            fetchers=0, profile_retry=0.0, profile_timeout=0.01, redraw_interval=1000.0)
+    avatar = studio_avatar()
+    net = InMemoryNetwork()
+    bus = InMemoryBus(net)
+    profile = bench_profile("alice", avatar.vertex_map.n_params, np.random.default_rng(0))
+    bus.declare_token(online_key("s", "alice"))
+    service = RendererService(InMemoryBus(net), config, {"cartoon": avatar}, CountingDrawer())
+    service.step()
+    senders = {"alice": (bus, profile.ranges)}
+    n = HELD_BEFORE_PROFILE + 3
+    for seq in range(n):
+        send(senders, "alice", seq)
+    assert service.step() == []
+    assert service.counts["no_profile"] == n and service.playout.counts()["accepted"] == 0
+    bus.serve(profile_key("s", "alice"), encode_profile(profile))
+    drawn = service.step()
+    assert [d.seq for d in drawn] == [n - 1]  # the newest held frame, in the step the profile came
+    # the newest few were kept; the three before them stay counted as dropped for want of a profile
+    assert service.playout.counts()["accepted"] == HELD_BEFORE_PROFILE
+    assert service.counts["no_profile"] == 3
+    send(senders, "alice", n)
+    assert [d.seq for d in service.step()] == [n]
+
+
 def test_a_late_step_decodes_only_each_players_newest_frames():
     config = RendererConfig(session="s", playout=PlayoutConfig(delay=0.0), fetchers=0, keep_newest=2)
     service, senders, _ = world(["alice"], config)

@@ -17,7 +17,11 @@ their quadric error over the rest shape and every expression, ``cluster_lod`` cl
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import functools
 import math
+import time
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -303,14 +307,20 @@ class TileRenderer:
     textures as ``Renderer.render`` does (True) or bilinearly from the nearest mip level (False);
     vertex_lighting: light each vertex and blend across the triangle (a quarter less of the
     software rasteriser's time at 160x120, where a triangle covers a few pixels) instead of
-    lighting each pixel as ``Renderer.render`` does."""
+    lighting each pixel as ``Renderer.render`` does; release_gil: make the draw calls and wait
+    for the rasteriser through ctypes, which lets go of Python's lock (moderngl holds it), so
+    that other threads (the network's callbacks, which stamp each frame's arrival) run during
+    a pass instead of after it: with passes of 16 tiles, a thread waking every 0.6 ms waited a
+    median 3 ms for the lock with False and under 0.1 ms with True; the pixels are the same."""
 
     def __init__(self, renderer: Renderer | None = None, trilinear: bool = False,
-                 vertex_lighting: bool = False):
+                 vertex_lighting: bool = False, release_gil: bool = True):
         self.renderer = renderer if renderer is not None else default_renderer()
         self.trilinear = trilinear
         self.vertex_lighting = vertex_lighting
         self.ctx = self.renderer.ctx
+        # only where the ctypes entry points reach this very context (else moderngl's calls)
+        self.release_gil = release_gil and _reaches(self.ctx)
         if vertex_lighting:
             vs = _TILE_VERTEX_SHADER.replace("#version 330\n", "#version 330\n#define VERTEX_LIGHTING\n", 1)
             self.program = self.ctx.program(vertex_shader=vs,
@@ -324,6 +334,9 @@ class TileRenderer:
         self._batches: OrderedDict[tuple[int, int], _Batch] = OrderedDict()
         self._textures: OrderedDict[int, tuple[np.ndarray, object]] = OrderedDict()
         self._motion = None
+        # the last pass's seconds: in GL calls (vertex upload, draw calls), in its read-back (the
+        # software rasteriser finishing the pass, then the copy)
+        self.last_times: tuple[float, float] = (0.0, 0.0)
 
     @property
     def page(self) -> tuple[int, int] | None:
@@ -346,6 +359,29 @@ class TileRenderer:
         """Upload ``mesh``'s texture and make its batch before the first pass needs them."""
         self._texture(mesh.texture)
         self._batch(mesh, 1)
+
+    def reserve(self, mesh: Mesh, count: int) -> None:
+        """Make ``mesh``'s batch hold ``count`` copies now rather than in the first pass that
+        draws that many."""
+        self._texture(mesh.texture)
+        self._batch(mesh, count)
+
+    def rehearse(self, tiles: Sequence[Tile], light: Light | None = None) -> None:
+        """Draw ``tiles`` into a scratch framebuffer and throw the pictures away (the page is
+        untouched): what the first pass of new buffers costs the GL is paid now."""
+        if tiles:
+            self._pass(tiles, light, (0, 0, 0), 0.05, 20.0)
+
+    def reserve_framebuffers(self, sizes: Sequence[tuple[int, int]]) -> None:
+        """Make (and clear once) a scratch framebuffer of each (width, height), as passes of
+        those sizes would; at most the 16 kept are made."""
+        for size in list(sizes)[-16:]:
+            self._framebuffer(tuple(size)).clear(0.0, 0.0, 0.0, 1.0, depth=1.0)
+        # the clears run now (the software rasteriser defers them to the next pass otherwise)
+        if self.release_gil:
+            _finish_without_gil()
+        else:
+            self.ctx.finish()
 
     def _framebuffer(self, size: tuple[int, int]):
         fbo = self._fbos.get(size)
@@ -430,6 +466,7 @@ class TileRenderer:
 
     def _pass(self, tiles: Sequence[Tile], light: Light | None, background, near: float,
               far: float) -> list[np.ndarray]:
+        started = time.perf_counter()
         light = light if light is not None else Light()
         # tiles of one triangulation, texture, camera and culling go in one draw call, in
         # consecutive rows of the motion texture
@@ -494,7 +531,12 @@ class TileRenderer:
                     self._texture(m.texture).use(location=0)
                     if lead.cull:
                         ctx.enable(ctx.CULL_FACE)
-                    batch.vao.render(vertices=3 * len(m.faces) * count)
+                    n_indices = 3 * len(m.faces) * count
+                    draw = gl_draw() if self.release_gil else None
+                    if draw is None:
+                        batch.vao.render(vertices=n_indices)
+                    else:  # the same draw call, through ctypes: the vertex work without the GIL
+                        draw(prog.glo, batch.vao.glo, n_indices)
                     if lead.cull:
                         ctx.disable(ctx.CULL_FACE)
                 first += count
@@ -502,12 +544,16 @@ class TileRenderer:
             for c in range(4):
                 ctx.disable_direct(_GL_CLIP_DISTANCE0 + c)
         # one read of the whole scratch framebuffer (RGBA is Mesa's fast path), one conversion
+        submitted = time.perf_counter()
+        if self.release_gil:
+            _finish_without_gil()
         rgba = np.frombuffer(fbo.read(components=4, alignment=1), dtype=np.uint8).reshape(size[1], size[0], 4)
         rgb = cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB)
         rgb.setflags(write=False)
         out: list[np.ndarray | None] = [None] * len(tiles)
         for i, (x, y) in zip(order, places, strict=True):
             out[i] = rgb[y:y + tiles[i].camera.height, x:x + tiles[i].camera.width]
+        self.last_times = (submitted - started, time.perf_counter() - submitted)
         return out
 
     def _texture(self, tex: np.ndarray):
@@ -561,6 +607,77 @@ class TileRenderer:
             self._motion = None
         self.program.release()
         self._page, self._shown = None, {}
+
+
+@functools.cache
+def gl_finish():
+    """glFinish of the process's GL library through ctypes, which lets go of Python's lock
+    during the call (moderngl holds it); None where the library cannot be found."""
+    lib = _gl_library()
+    fn = getattr(lib, "glFinish", None) if lib is not None else None
+    if fn is None:
+        return None
+    fn.argtypes, fn.restype = [], None
+    return fn
+
+
+@functools.cache
+def gl_draw():
+    """A function (program, vertex array, n_indices) drawing that many 32-bit indexed triangles
+    of the vertex array with the program, as moderngl's ``VertexArray.render`` does, through
+    ctypes (so without holding Python's lock while the software rasteriser runs the vertex
+    shaders); None where the GL library cannot be found."""
+    lib = _gl_library()
+    try:
+        use, bind, elements = lib.glUseProgram, lib.glBindVertexArray, lib.glDrawElements
+    except AttributeError:  # (None has none of them either)
+        return None
+    use.argtypes, use.restype = [ctypes.c_uint], None
+    bind.argtypes, bind.restype = [ctypes.c_uint], None
+    elements.argtypes, elements.restype = [ctypes.c_uint, ctypes.c_int, ctypes.c_uint, ctypes.c_void_p], None
+
+    def draw(program: int, vertex_array: int, n_indices: int) -> None:
+        use(program)
+        bind(vertex_array)
+        elements(0x0004, n_indices, 0x1405, None)  # GL_TRIANGLES, GL_UNSIGNED_INT, from index 0
+
+    return draw
+
+
+@functools.cache
+def _gl_library():
+    for name in (ctypes.util.find_library("GL"), "libGL.so.1", ctypes.util.find_library("OpenGL")):
+        if not name:
+            continue
+        try:
+            return ctypes.CDLL(name)
+        except OSError:
+            continue
+    return None
+
+
+def _reaches(ctx) -> bool:
+    """Whether GL calls through ctypes land in ``ctx``, the current context: the renderer
+    string read through them is the one moderngl reads."""
+    lib = _gl_library()
+    if lib is None or gl_finish() is None or gl_draw() is None:
+        return False
+    try:
+        get = lib.glGetString
+    except AttributeError:
+        return False
+    get.argtypes, get.restype = [ctypes.c_uint], ctypes.c_char_p
+    got = get(0x1F01)  # GL_RENDERER
+    return got is not None and got.decode("utf-8", "replace") == str(ctx.info["GL_RENDERER"])
+
+
+def _finish_without_gil() -> None:
+    """Wait for the GL work queued so far (the software rasteriser's threads finishing a pass)
+    without holding Python's lock, so that other threads (the network's callbacks) run
+    meanwhile; the read-back after it only copies."""
+    fn = gl_finish()
+    if fn is not None:
+        fn()
 
 
 def cluster_lod(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, cell: float,

@@ -17,6 +17,7 @@ the rasteriser's time for 64 studio heads fell by about 40 %.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -110,6 +111,9 @@ class GridDrawer(AvatarDrawer):
         self._linear: dict[str, _Linear | None] = {}
         self._cull: dict[str, bool] = {}
         self._capacity = 0
+        self.last_parts: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._warmed: dict[str, object] = {}   # name -> avatar, for what a growing page reserves
+        self._redraw = False                    # the page grew since the last pass
 
     # --- layout --------------------------------------------------------------------------------
 
@@ -130,6 +134,38 @@ class GridDrawer(AvatarDrawer):
         """Give the player's tile back (a later player takes it)."""
         self._slots.pop(player, None)
         self._last.pop(player, None)
+
+    def place(self, player: str) -> None:
+        """Give a player that joined its tile now, before its first frame: the page grows (and
+        the GL buffers and framebuffers for a pass of every tile are made) while nobody waits
+        for a picture, instead of in the pass that draws the first frames."""
+        if self._place([player]):
+            self._reserve()
+
+    def _reserve(self) -> None:
+        """Make what a pass of up to every tile of the page needs: each warmed avatar's batch of
+        that many copies, and a framebuffer of each size such a pass packs into."""
+        if self._tiles is None:
+            return
+        if self._tiles.resize(self.page_size(), self.background):
+            self._redraw = True  # the new page is blank: the next pass draws every player again
+        cols, rows = grid_shape(self._capacity)
+        sizes = [(k * self.width, self.height) for k in range(1, cols + 1)]
+        sizes += [(cols * self.width, r * self.height) for r in range(2, rows + 1)]
+        self._tiles.reserve_framebuffers(sizes)
+        for avatar in self._warmed.values():
+            linear = self._linear_of(avatar)
+            if linear is None:
+                continue
+            self._tiles.reserve(linear.template, self._capacity)
+            # a throwaway pass through the grown buffers: their first draw is paid here. Of every
+            # tile while nobody is drawn yet (it costs nobody a frame; a first pass of 64 tiles
+            # otherwise takes ~10 ms more CPU); of one once others stream (a full throwaway pass
+            # would hold their frames up longer than it saves)
+            (mesh, v, nrm), = self._meshes(avatar, [np.zeros(int(avatar.vertex_map.n_params))])
+            tile = Tile(mesh, self.camera_for(avatar), (0, 0), vertices=v, normals=nrm,
+                        cull=self.culls(avatar))
+            self._tiles.rehearse([tile] * (1 if self._last else self._capacity), self.light)
 
     def _place(self, players: list[str]) -> bool:
         """Give each new player a tile; True when the page had to grow."""
@@ -232,6 +268,7 @@ class GridDrawer(AvatarDrawer):
         mesh = linear.template if linear is not None else avatar.mesh(np.zeros(avatar.vertex_map.n_params))
         self._tiles.prepare(mesh)
         self.culls(avatar)
+        self._warmed[avatar.name] = avatar
 
     def batches(self, avatar) -> bool:
         """Whether the players of ``avatar`` get their meshes in one batch (its mesh is linear)."""
@@ -249,8 +286,9 @@ class GridDrawer(AvatarDrawer):
             self._last[player] = (avatar, c, pose)
         grew = self._place([it[0] for it in items])
         fresh = self._tiles.resize(self.page_size(), self.background)
-        if grew or fresh:
+        if grew or fresh or self._redraw:
             todo = [(p, *self._last[p]) for p in sorted(self._last)]
+            self._redraw = False
         else:
             todo = items
         if not todo:
@@ -258,6 +296,7 @@ class GridDrawer(AvatarDrawer):
         by_avatar: dict[str, list] = {}
         for it in todo:
             by_avatar.setdefault(it[1].name, []).append(it)
+        t0 = time.perf_counter()
         tiles, players = [], []
         for group in by_avatar.values():
             avatar = group[0][1]
@@ -268,7 +307,11 @@ class GridDrawer(AvatarDrawer):
                                                            Rs, ts, ss, strict=True):
                 tiles.append(Tile(mesh, cam, self.origin(player), R, t, float(s), v, n, cull))
                 players.append(player)
+        t1 = time.perf_counter()
         pictures = self._tiles.draw(tiles, self.light, self.background)
+        submit, read = self._tiles.last_times
+        # the pass's (meshes, GL submit, read-back) seconds, for a loop's trace
+        self.last_parts = (t1 - t0, submit, read)
         return dict(zip(players, pictures, strict=True))
 
     def page(self) -> np.ndarray | None:

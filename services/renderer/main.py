@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import logging
 import signal
@@ -60,12 +61,17 @@ class VideoOutputs:
 @dataclass(frozen=True)
 class RunOptions:
     """fps: the rate of the video files and of redraws between frames; idle_exit: stop after
-    this long with nobody drawn (once someone was); max_wait: longest sleep between passes (s)."""
+    this long with nobody drawn (once someone was); max_wait: longest sleep between passes (s);
+    freeze_gc: while the loop runs, leave what exists when it starts (modules, avatars, GL
+    objects: tens of thousands of objects) out of Python's garbage collections, so that a full
+    collection looks only at what the loop made (a full collection of everything stops every
+    thread of a renderer for about 15-25 ms of CPU, all players at once)."""
 
     fps: float = 25.0
     duration: float | None = None
     idle_exit: float | None = None
     max_wait: float = 0.05
+    freeze_gc: bool = True
 
 
 def run_renderer(service: RendererService, options: RunOptions, stop: threading.Event,
@@ -75,6 +81,16 @@ def run_renderer(service: RendererService, options: RunOptions, stop: threading.
     Between passes the loop sleeps until the next frame is due or new frames arrive, whichever
     is first (at most ``max_wait`` s, so ``stop`` is seen). ``on_pass`` (optional) is called
     with each non-empty pass's Drawn list after the sinks."""
+    if options.freeze_gc:
+        gc.freeze()  # at once: no collection first, which would hold up the first frames
+    try:
+        return _loop(service, options, stop, sinks, on_pass)
+    finally:
+        if options.freeze_gc:
+            gc.unfreeze()
+
+
+def _loop(service: RendererService, options: RunOptions, stop: threading.Event, sinks, on_pass) -> dict:
     start = time.monotonic()
     last_drawn = None
     while not stop.is_set():
@@ -95,7 +111,13 @@ def run_renderer(service: RendererService, options: RunOptions, stop: threading.
             break
         pause = min(service.next_wake() - service.clock(), options.max_wait)
         if pause > 0:
-            service.wait(pause)
+            trace = service.trace
+            if trace is None:
+                service.wait(pause)
+            else:
+                began = service.clock()
+                woken = service.wait(pause)
+                trace.wait(began, pause, service.clock() - began, woken)
     return service.stats()
 
 

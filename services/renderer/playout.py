@@ -412,6 +412,11 @@ class Playout:
     def players(self) -> list[str]:
         return sorted(self._players)
 
+    def add(self, player: str) -> None:
+        """Make the player's buffer now (it joined), not on its first frame's arrival."""
+        if player not in self._players:
+            self._players[player] = PlayerBuffer(self.config)
+
     def push(self, player: str, frame: Frame, arrival: float) -> str:
         buffer = self._players.get(player)
         if buffer is None:

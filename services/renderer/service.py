@@ -9,7 +9,9 @@ fades or interpolates between frames, at most every ``redraw_interval`` and not 
 next frame is expected (``redraw_at``); all players of a step are drawn in one pass when the
 drawer can (GridDrawer). What arrives while a step runs waits for the next
 one, which draws only the newest state: a renderer that falls behind skips, it does not queue.
-Bad messages are counted and logged, never raised.
+Bad messages are counted and logged, never raised. A player's tile, playout buffer and decoding
+tables are made when it joins and its profile comes, not in the pass of its first frame. Given a
+``LoopTrace`` (services.renderer.trace), each step notes where its time went.
 """
 
 from __future__ import annotations
@@ -29,16 +31,20 @@ from pathlib import Path
 import numpy as np
 
 from facecast.memory import MemoryReleaser
-from protocol.codec import RejectCounter, decode_frames, decode_profile
+from protocol.codec import RejectCounter, decode_frames, decode_profile, encode_frame
 from protocol.keys import parse_key, pattern, profile_key
 from protocol.limits import FRAME_MAX_BYTES, ProtocolError
-from protocol.messages import Profile
+from protocol.messages import Frame, Profile
 from services.stats import percentiles
 
-from .draw import AvatarDrawer, retarget
+from .draw import NEUTRAL_POSE, AvatarDrawer, retarget
 from .playout import Playout, PlayoutConfig
+from .trace import LoopTrace, StepRecord
 
 log = logging.getLogger("facecast.renderer")
+
+# frames of a player kept until its profile comes (a second of frames at 8 Hz, a third at 25 Hz)
+HELD_BEFORE_PROFILE = 8
 
 
 @dataclass(frozen=True)
@@ -83,6 +89,7 @@ class _Player:
     arrivals: dict = field(default_factory=dict)  # seq -> receiver time, the last few frames
     last_arrival: float | None = None    # receiver time of the newest frame accepted
     gaps: deque = field(default_factory=lambda: deque(maxlen=16))  # between accepted frames (s)
+    held: deque = field(default_factory=lambda: deque(maxlen=HELD_BEFORE_PROFILE))  # frames before it
 
     interval: float | None = None        # the median of ``gaps`` once there are a few, else None
 
@@ -151,8 +158,10 @@ class RendererService:
     """One renderer over a bus (ZenohBus or InMemoryBus). ``avatars``: id -> enroll AvatarModel."""
 
     def __init__(self, bus, config: RendererConfig, avatars: Mapping[str, object],
-                 drawer: AvatarDrawer | None = None, clock: Callable[[], float] = time.time):
+                 drawer: AvatarDrawer | None = None, clock: Callable[[], float] = time.time,
+                 trace: LoopTrace | None = None):
         self.bus = bus
+        self.trace = trace  # where the loop's time went, when asked for (see .trace)
         self.config = config
         self.avatars = dict(avatars)
         self.drawer = drawer if drawer is not None else AvatarDrawer()
@@ -183,6 +192,9 @@ class RendererService:
             p = self.players[name] = _Player()
             self.counts["joined"] += 1
             log.info("player %s joined", name)
+            place = getattr(self.drawer, "place", None)
+            if place is not None:  # its tile now, not in the pass of its first frame
+                place(name)
         return p
 
     def _fetch_loop(self) -> None:
@@ -231,6 +243,19 @@ class RendererService:
             return
         p.profile = profile
         self._choose_avatar(name, p)
+        self._prepare(name, profile)
+
+    def _prepare(self, name: str, profile: Profile) -> None:
+        """What a player's first frames would otherwise set up in the pass that draws them (the
+        codec's tables for its ranges, its playout buffer), done when its profile comes: 64
+        players whose first frames come together cost the first step ~15 ms more otherwise."""
+        self.playout.add(name)
+        try:
+            neutral = Frame(seq=0, capture_time=0.0, pose=NEUTRAL_POSE.copy(),
+                            appearance=np.zeros(profile.ranges.n_appearance), fit_error=0.0)
+            decode_frames([encode_frame(neutral, profile.ranges)], [profile.ranges])
+        except ProtocolError as exc:  # its frames will be rejected and counted as they come
+            log.debug("no frame tables for %s: %s", name, exc)
 
     def _choose_avatar(self, name: str, p: _Player) -> None:
         profile = p.profile
@@ -280,12 +305,16 @@ class RendererService:
             else:
                 self._player(name)
 
-    def _take_frames(self, now: float) -> None:
+    def _take_frames(self, now: float) -> int:
+        """Take the frames waiting in the inbox; returns how many there were. A player's frames
+        that came before its profile are held (the newest HELD_BEFORE_PROFILE) and taken with the
+        first step after it comes, so a joining player's first frames are shown, not lost."""
         msgs = self._frames.drain()
+        waiting = len(msgs)
         keep = self.config.keep_newest
         if keep is not None:
             msgs = self._newest(msgs, keep)
-        todo = []
+        todo = self._held()
         for msg in msgs:
             self.counts["frames"] += 1
             name = self._names.get(msg.key)
@@ -301,9 +330,28 @@ class RendererService:
             p = self._player(name)
             self._fetch_profile(name, p, now)
             if p.profile is None:
+                # counted while held and for good once it falls out of the held few
                 self.counts["no_profile"] += 1
+                p.held.append(msg)
                 continue
             todo.append((msg, name, p))
+        self._accept(todo)
+        return waiting
+
+    def _held(self) -> list:
+        """The held frames of players whose profile has come, as (msg, name, player), taken out."""
+        todo = []
+        for name, p in self.players.items():
+            if p.held and p.profile is not None:
+                self.counts["no_profile"] -= len(p.held)
+                todo.extend((msg, name, p) for msg in p.held)
+                p.held.clear()
+        return todo
+
+    def _accept(self, todo: list) -> None:
+        """Decode (msg, name, player) items and push them into the playout buffer."""
+        if not todo:
+            return
         # the step's frames are decoded together (a header parse each, one dequantisation)
         frames = decode_frames([msg.payload for msg, _, _ in todo],
                                [p.profile.ranges for _, _, p in todo])
@@ -354,11 +402,14 @@ class RendererService:
         self.releaser.maybe()
         self._take_answers()
         # Frames first: those sent just before a player left must not bring it back.
-        self._take_frames(now)
+        messages = self._take_frames(now)
         self._take_presence()
         for name, p in self.players.items():
             if p.profile is None:
                 self._fetch_profile(name, p, now)
+        self._accept(self._held())  # what came before a profile that came just now
+        trace = self.trace
+        taken = self.clock() if trace is not None else now
         todo = []
         # each player's picture as a Plan: its pose and C_G are worked out only for players drawn
         # (or whose redraw is due), not for every player on every step
@@ -370,6 +421,9 @@ class RendererService:
             if self._changed(p, shown, now):
                 todo.append((name, p, shown, retarget(p.atm, shown.appearance)))
         if not todo:
+            if trace is not None:
+                planned = self.clock()
+                trace.step(StepRecord(now, taken, planned, planned, messages, 0))
             return []
         draw_players = getattr(self.drawer, "draw_players", None)
         started_at = self.clock()
@@ -402,6 +456,9 @@ class RendererService:
                              seq=shown.seq, capture_time=capture_time, drawn_at=drawn_at,
                              delay=self.playout.delay_of(name), arrived_at=p.arrivals.get(shown.seq),
                              started_at=started_at))
+        if trace is not None:
+            trace.step(StepRecord(now, taken, started_at, drawn_at, messages, len(todo),
+                                  tuple(getattr(self.drawer, "last_parts", ()))))
         return out
 
     def next_wake(self) -> float:

@@ -30,3 +30,22 @@ def test_bench_stream_draws_every_player_through_two_routers():
     # the publishers' and both router processes' CPU over the run, per frame sent
     assert run["players_cpu_ms_per_frame_sent"] > 0 and run["routers_cpu_ms_per_frame_sent"] > 0
     assert 0 < run["delivered_total"] <= 1.0
+
+
+def test_bench_stream_traces_where_the_renderers_time_went():
+    from bench.stream import run_stream
+
+    figures = run_stream([2], seconds=1.5, rate=20.0, size=(80, 60), seed=1, trace=True)
+    run = figures["by_players"]["2"]
+    trace = run["trace"]
+    assert trace["passes"] == run["passes"] and trace["steps"] >= trace["passes"]
+    frames = trace["all_frames"]
+    # every frame drawn for the first time is split into transit, queueing and drawing
+    assert frames["count"] == round(run["fps_total"] * 1.5)
+    assert frames["transit_ms_p50"] >= 0 and frames["queued_ms_p50"] >= 0 and frames["drawing_ms_p50"] > 0
+    assert set(trace["draw_parts_ms_total"]) == {"meshes", "submit", "read"}
+    assert trace["late_frames"]["count"] >= 1 and trace["gc"]["collections"] >= 0
+    # the publishers' own ticks, and the first second apart from the rest
+    assert run["publisher_burst_ms_p50"] > 0 and run["publisher_tick_late_ms_p50"] is not None
+    assert None not in (run["latency_ms_p99_first_second"], run["latency_ms_p99_after_first_second"])
+    assert run["player_p99_ms_min"] <= run["player_p99_ms_max"] and run["redraws"] >= 0
