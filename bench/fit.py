@@ -58,7 +58,8 @@ class FitBenchOptions:
     over-turned solutions (FitSettings.reject_flips); init: the generic start of both methods ("coarse",
     "box", or "landmarks": ``localiser``'s points in each camera the method fits, found on the same noisy
     images); landmark_weight: FitSettings.landmark_weight (None: its default); race: FitSettings.race_deg,
-    the yaw offsets of the generic fit's race (None: its default; () or (0,): no race); tracking: also
+    the yaw offsets of the generic fit's race (None: its default; () or (0,): no race); coarse_race,
+    anchor_one_camera: FitSettings.coarse_race and .anchor_one_camera (None: the defaults); tracking: also
     run the tracking and kernel timings; fresh: refit cached cells."""
 
     json_path: str | None = None
@@ -87,6 +88,8 @@ class FitBenchOptions:
     landmark_weight: float | None = None
     race: tuple[float, ...] | None = None
     position_weight: float | None = None
+    coarse_race: str | None = None
+    anchor_one_camera: bool | None = None
     tracking: bool = True
     fresh: bool = False
 
@@ -208,6 +211,10 @@ def fit_settings(o: FitBenchOptions):
         over["position_weight"] = float(o.position_weight)
     if o.race is not None:
         over["race_deg"] = tuple(float(d) for d in o.race)
+    if o.coarse_race is not None:
+        over["coarse_race"] = str(o.coarse_race)
+    if o.anchor_one_camera is not None:
+        over["anchor_one_camera"] = bool(o.anchor_one_camera)
     moaam = FitSettings(mode="moaam", budget_warps=o.budget, depth=o.depth, init=o.init, detrend=o.detrend,
                         **over)
     soaam = FitSettings(mode="soaam", budget_warps=o.soaam_budget or o.budget // 2, init=o.init,
@@ -219,7 +226,8 @@ def cell_settings(o: FitBenchOptions) -> dict:
     """What identifies a cell's figures (and its cache entry)."""
     keys = ("seed", "rig_angle", "noise", "background", "identities", "frames", "learning_identities",
             "expressions", "budget", "soaam_budget", "depth", "init", "detrend", "operators", "check",
-            "localiser", "landmark_weight", "race", "position_weight")
+            "localiser", "landmark_weight", "race", "position_weight", "coarse_race",
+            "anchor_one_camera")
     return {k: getattr(o, k) for k in keys}
 
 
@@ -282,11 +290,12 @@ def rotation_error(angles_a, angles_b) -> float:
 
 
 def failure_record(i: int, o: FitBenchOptions, sample, res, gm: float, gx: float, theta_th_deg: float,
-             tables=None) -> dict:
+             tables=None, faces_found: int | None = None) -> dict:
     """One failed MOAAM frame: pose, region, cause and stage ("start": the start itself was off, its
     GTE_mean in the centre camera above FAIL_GTE (``gte_start``, with ``tables`` and the start's
     chromosome), else its yaw more than 15 degrees off; "switch": the switch went single-objective on the
-    camera the face turns away from; else "search": the start was right and the search lost it)."""
+    camera the face turns away from; else "search": the start was right and the search lost it);
+    faces_found: in how many of the fitted cameras the localiser found a face (None: no localiser)."""
     pose = _pose_error(res.P, sample)
     true_angles = [pose["pitch_true"], pose["yaw_true"], pose["roll_true"]]
     rot = rotation_error([pose["pitch_fit"], pose["yaw_fit"], pose["roll_fit"]], true_angles)
@@ -313,15 +322,18 @@ def failure_record(i: int, o: FitBenchOptions, sample, res, gm: float, gx: float
     return {"frame": i, "identity": i // max(o.frames, 1), "gte_mean": gm, "gte_max": gx, **pose,
             "rotation_err": rot, "yaw_start": start_yaw, "gte_start": gte_start, "region": res.region,
             "rejected": int(res.rejected), "cause": cause,
-            "stage": stage}
+            "stage": stage, "faces_found": None if faces_found is None else int(faces_found)}
 
 
 def failure_summary(failures: list[dict]) -> dict:
-    """Counts of the failure log by cause and by stage."""
-    out: dict = {"n": len(failures), "by_cause": {}, "by_stage": {}}
+    """Counts of the failure log by cause, by stage and by the cameras the localiser found the face in."""
+    out: dict = {"n": len(failures), "by_cause": {}, "by_stage": {}, "by_faces_found": {}}
     for f in failures:
         out["by_cause"][f["cause"]] = out["by_cause"].get(f["cause"], 0) + 1
         out["by_stage"][f["stage"]] = out["by_stage"].get(f["stage"], 0) + 1
+        if f.get("faces_found") is not None:
+            key = str(f["faces_found"])
+            out["by_faces_found"][key] = out["by_faces_found"].get(key, 0) + 1
     return out
 
 
@@ -404,7 +416,8 @@ def fit_cell(o: FitBenchOptions, model, tables, work: Path, out: Path, rng: np.r
                               int(res.warps), yaw, res.region))
         gm_m, gx_m = rows["moaam"][-1][:2]
         if gm_m > FAIL_GTE:
-            failures.append(failure_record(i, o, centre, res_m, gm_m, gx_m, theta, tables))
+            n_found = None if found is None else sum(f is not None for f in (found[0], found[2]))
+            failures.append(failure_record(i, o, centre, res_m, gm_m, gx_m, theta, tables, n_found))
         marks = [(truth, (0, 0, 255)), (pred_s, (255, 128, 0)), (pred_m, (0, 255, 0))]
         tiles.append((gm_m, i, _draw(imgs[1], marks, f"yaw {yaw:+.0f} {res_m.region} {gm_m:.2f}")))
     cell: dict = {"settings": cell_settings(o)}
@@ -679,6 +692,13 @@ def fit(parser: argparse.ArgumentParser):
                         help="yaw offsets (degrees; negative: back towards frontal) of the generic fit's "
                              "race: searches from the start and from it re-posed by each, the best by the "
                              "objective (0: no race; default: the fitter's)")
+    parser.add_argument("--coarse-race", default=None, choices=("never", "untrusted", "always"),
+                        help="race the landmarks start against the coarse start, each on half the budget "
+                             "(untrusted: only where every camera with landmarks sees the start's face at 60 "
+                             "degrees or more; default: the fitter's)")
+    parser.add_argument("--anchor-one-camera", action="store_true", default=None,
+                        help="the landmark anchor (--landmark-weight) only where the localiser found the "
+                             "face in one of MOAAM's cameras")
     parser.add_argument("--no-detrend", dest="detrend", action="store_false",
                         help="z-scored textures in the objective instead of removing a shading plane")
     parser.add_argument("--operators", default="default", choices=OPERATORS,

@@ -42,8 +42,9 @@ class StudioSweepOptions:
     start_backend: the localiser whose left and right landmarks start MOAAM (None: the first of
     ``backends`` that works, "aam" excluded); landmark_weight: the landmarks MOAAM's landmark anchor
     (FitSettings.landmark_weight; None: the fitter's default, 0: the photometric search alone);
-    position_weight: the position prior of MOAAM from landmarks (FitSettings.position_weight; None: the
-    fitter's default); work: the dataset and model cache (shared with bench fit)."""
+    anchor_one_camera: FitSettings.anchor_one_camera (None: the fitter's default); position_weight: the
+    position prior of MOAAM from landmarks (FitSettings.position_weight; None: the fitter's default); work:
+    the dataset and model cache (shared with bench fit)."""
 
     seeds: tuple[int, ...] = (0, 1)
     rig_angles: tuple[float, ...] = (25.0, 40.0)
@@ -56,6 +57,7 @@ class StudioSweepOptions:
     backends: tuple[str, ...] = BACKENDS
     start_backend: str | None = None
     landmark_weight: float | None = None
+    anchor_one_camera: bool | None = None
     position_weight: float | None = None
     work: str = ".cache/bench-fit"
 
@@ -146,6 +148,8 @@ def sweep_run(seed: int, rig_angle: float, o: StudioSweepOptions, rng: np.random
     fit = FitSettings(mode="moaam", budget_warps=o.budget, depth=True, init="landmarks")
     if o.landmark_weight is not None:
         fit = replace(fit, landmark_weight=float(o.landmark_weight))
+    if o.anchor_one_camera is not None:
+        fit = replace(fit, anchor_one_camera=bool(o.anchor_one_camera))
     if o.position_weight is not None:
         fit = replace(fit, position_weight=float(o.position_weight))
     theta = float(np.degrees(threshold_angle([frames[0]["left"].camera, frames[0]["right"].camera])))
@@ -172,7 +176,8 @@ def sweep_run(seed: int, rig_angle: float, o: StudioSweepOptions, rng: np.random
                                         yaw))
         gm, gx = rows["moaam_landmarks"][-1][:2]
         if gm > FAIL_GTE:
-            failures.append(failure_record(i, fo, centre, res, gm, gx, theta, tables))
+            failures.append(failure_record(i, fo, centre, res, gm, gx, theta, tables,
+                                           sum(f is not None for f in found)))
         if any(f is not None for f in found):
             from facecast.locate.multiview import multiview_start
 

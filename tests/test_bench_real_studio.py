@@ -20,6 +20,8 @@ def test_the_sweep_logs_every_frame_moaam_got_wrong(tmp_path):
     failed = round((1.0 - lm["gte_mean_le_0.1"]) * lm["frames"])
     assert len(run["failures"]) == failed == run["failure_summary"]["n"]
     assert sum(run["failure_summary"]["by_stage"].values()) == failed
+    assert sum(run["failure_summary"]["by_faces_found"].values()) == failed
     for f in run["failures"]:
         assert f["gte_mean"] > 0.1 and f["stage"] in ("start", "switch", "search") and f["cause"]
         assert 0 <= f["frame"] < run["frames"] and "gte_start" in f and "yaw_start" in f
+        assert f["faces_found"] in (0, 1, 2)

@@ -19,6 +19,18 @@ def _truth(model, yaw_deg=30.0, seed=1):
     return np.concatenate([C, [0.05, np.radians(yaw_deg), -0.03, 0.01, -0.008, 1.03]])
 
 
+def _turned_points_scene(model, tables, rig):
+    """A face at 25 degrees drawn in cameras 0 and 2, and each camera's points of the pose 20 degrees
+    further turned: (x, pair, frame, wrong, images, points)."""
+    x = _truth(model, 25.0, 2)
+    pair = [rig.cameras[0], rig.cameras[2]]
+    n_c = model.n_params
+    frame = render_instance(model, x[:n_c], x[n_c:], rig.cameras, np.random.default_rng(3))
+    wrong = turned(tables, x[None], np.radians(20.0))[0]
+    points = [geometry(tables, wrong[None], cam)[0][0] for cam in pair]
+    return x, pair, frame, wrong, [frame.images[0], frame.images[2]], points
+
+
 def test_the_cost_is_least_at_the_points_and_grows_away_from_them(model, tables, rig):
     x = _truth(model)
     pair = [rig.cameras[0], rig.cameras[2]]
@@ -54,13 +66,7 @@ def test_the_weight_must_be_non_negative():
 def test_the_anchor_pulls_the_fit_to_the_points_and_repeats(model, tables, rig):
     """Points from a pose 20 degrees further turned than the face drawn: without the anchor the search
     follows the images back towards the truth, with a heavy anchor it stays with the points."""
-    x = _truth(model, 25.0, 2)
-    pair = [rig.cameras[0], rig.cameras[2]]
-    n_c = model.n_params
-    frame = render_instance(model, x[:n_c], x[n_c:], rig.cameras, np.random.default_rng(3))
-    wrong = turned(tables, x[None], np.radians(20.0))[0]
-    points = [geometry(tables, wrong[None], cam)[0][0] for cam in pair]
-    images = [frame.images[0], frame.images[2]]
+    x, pair, frame, wrong, images, points = _turned_points_scene(model, tables, rig)
 
     def fit(weight, seed=0):
         settings = FitSettings(init="landmarks", budget_warps=BUDGET, landmark_weight=weight)
@@ -156,3 +162,21 @@ def test_the_position_prior_holds_a_profile_where_the_start_put_it_and_leaves_fr
     a, _, _ = fit(front, 0.0)
     b, _, _ = fit(front, 20.0)
     np.testing.assert_array_equal(a.x, b.x)
+
+
+def test_anchor_one_camera_holds_only_a_start_that_rests_on_one_camera(model, tables, rig):
+    """With anchor_one_camera the anchor acts where the localiser found the face in one camera only: there
+    the fit is the anchored fit's, with points in both cameras it is the photometric fit's."""
+    x, pair, frame, wrong, images, both = _turned_points_scene(model, tables, rig)
+    one = [None, both[1]]  # the camera the face turns to: trusted by its slant
+
+    def fit(points, weight, only_one):
+        settings = FitSettings(init="landmarks", budget_warps=BUDGET, landmark_weight=weight,
+                               anchor_one_camera=only_one)
+        return fit_frame(model, images, pair, rng=np.random.default_rng(0), tables=tables, landmarks=points,
+                         settings=settings)
+
+    np.testing.assert_array_equal(fit(both, 5.0, True).x, fit(both, 0.0, False).x)
+    held = fit(one, 5.0, True)
+    np.testing.assert_array_equal(held.x, fit(one, 5.0, False).x)
+    assert not np.array_equal(held.x, fit(one, 0.0, False).x)

@@ -7,6 +7,7 @@ import pytest
 
 from bench.fit import FitBenchOptions, FitMatrix, failure_cause, run_matrix, worst_cell
 from facecast.cli import main
+from facecast.errors import UsageError
 
 # The smallest studio configuration the benchmark runs on: each cell renders a few frames, so the runs
 # that fit cells are marked long; the pure parts run by default.
@@ -71,9 +72,11 @@ def test_matrix_has_a_cell_per_combination_resumes_and_repeats(work, tmp_path):
         assert set(c["goals"]) == {"gte_mean_le_0.1", "gte_max_le_0.2", "moaam_ge_soaam_outer_bins", "all"}
         assert c["failure_summary"]["n"] == len(c["failures"])
         assert sum(c["failure_summary"]["by_cause"].values()) == len(c["failures"])
+        assert sum(c["failure_summary"]["by_faces_found"].values()) == len(c["failures"])
         for f in c["failures"]:
             assert f["gte_mean"] > 0.1 and f["cause"] and f["stage"] in ("start", "switch", "search")
             assert f["rotation_err"] >= 0.0 and "gte_start" in f  # the start's own error in the centre camera
+            assert f["faces_found"] in (0, 1, 2)  # of the two cameras MOAAM fits
         assert (tmp_path / "a" / c["files"]["worst_strip"].split("/")[-1]).is_file()
     # today's single-cell keys are the first cell's
     assert first["moaam"] == cells[0]["moaam"] and first["soaam"] == cells[0]["soaam"]
@@ -149,4 +152,38 @@ def test_the_position_prior_is_a_cell_setting():
     base, held = FitBenchOptions(), FitBenchOptions(position_weight=0.1)
     assert fit_settings(base)[0].position_weight == POSITION_WEIGHT  # the fitter's default
     assert fit_settings(held)[0].position_weight == fit_settings(held)[1].position_weight == 0.1
+    assert cell_settings(base) != cell_settings(held)
+
+
+def test_the_coarse_race_is_a_cell_setting():
+    from bench.fit import cell_settings, fit_settings
+    from facecast.fit.fitter import COARSE_RACE
+
+    base, raced = FitBenchOptions(), FitBenchOptions(coarse_race="untrusted")
+    assert fit_settings(base)[0].coarse_race == COARSE_RACE  # the fitter's default
+    assert fit_settings(raced)[0].coarse_race == fit_settings(raced)[1].coarse_race == "untrusted"
+    assert cell_settings(base) != cell_settings(raced)
+    with pytest.raises(UsageError, match="coarse_race"):
+        fit_settings(FitBenchOptions(coarse_race="sometimes"))
+
+
+def test_the_failure_summary_counts_the_cameras_the_face_was_found_in():
+    from bench.fit import failure_summary
+
+    log = [{"cause": "over-turned", "stage": "search", "faces_found": 1},
+           {"cause": "mirror", "stage": "start", "faces_found": 1},
+           {"cause": "under-turned", "stage": "start", "faces_found": 2},
+           {"cause": "pitch-roll", "stage": "search", "faces_found": None}]  # fitted without a localiser
+    out = failure_summary(log)
+    assert out["n"] == 4 and out["by_faces_found"] == {"1": 2, "2": 1}
+    assert out["by_stage"] == {"search": 2, "start": 2}
+
+
+def test_the_one_camera_anchor_is_a_cell_setting():
+    from bench.fit import cell_settings, fit_settings
+
+    base = FitBenchOptions()
+    held = FitBenchOptions(landmark_weight=0.5, anchor_one_camera=True)
+    assert fit_settings(base)[0].anchor_one_camera is False  # the fitter's default
+    assert fit_settings(held)[0].anchor_one_camera and fit_settings(held)[1].anchor_one_camera
     assert cell_settings(base) != cell_settings(held)

@@ -15,7 +15,8 @@ matches to any smooth skin or background. With ``reject_flips`` a plausibility c
 against their mirror flip and turned-back re-posings. With ``landmark_weight`` a landmarks start's
 search objective also keeps the localiser's points as a soft term (the landmark anchor,
 :mod:`facecast.fit.anchor`), against the search drifting from a good start to a wrong pose that the
-photometric objective scores about as well.
+photometric objective scores about as well. With ``coarse_race`` a landmarks start the fitter does not
+trust (every camera it rests on sees the face from 60 degrees on) races a search from the coarse start.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from ..geometry import Camera
 from . import ga, nsga2, plausible, start
 from .anchor import (
     POSITION_SIGMA_M,
+    SLANT_NONE_DEG,
     LandmarkAnchor,
     PositionPrior,
     anchor_costs,
@@ -70,6 +72,15 @@ RACE_DEG: tuple[float, ...] = ()
 # runs went .974/.947/.895 -> 1.000/.974/.921 and its 40 degree runs stayed bit-exact (no camera sees a
 # profile past 60 degrees there). No measured cell or run got worse.
 POSITION_WEIGHT = 0.3
+# A landmarks start raced against the coarse start (FitSettings.coarse_race): "never", "untrusted" (only where
+# no camera whose points the start was fitted to sees its face within SLANT_NONE_DEG) or "always". Off by
+# default: on bench fit's noise-4 cluttered cells (3 identities x 10 frames, 3 fit streams each) "untrusted"
+# took MOAAM's failures on the 20 degree rigs of seeds 0-1 from 34 to 29 of 180 fits but left seeds 2-3 at
+# 32 of 180 (the 40 degree cells bit-identical: no start there is untrusted), and on the studio sweep (4
+# streams) seeds 0 and 2 at 25 degrees went from 3 and 9 to 3 and 10 failures of 152. Without the same-side
+# rule (see _coarse_race) the coarse start's mirror won at +-90 degrees (seeds 2-3: 4 fits at GTE ~2).
+COARSE_RACES = ("never", "untrusted", "always")
+COARSE_RACE = "never"
 SBX_OPS = ga.Operators(crossover_prob=0.9, mutation_prob=0.25, crossover="sbx", mutation="polynomial")
 
 
@@ -133,6 +144,19 @@ class FitSettings:
     At a profile the photometric search drifts the head about a centimetre backwards from a good start,
     which every camera's objective scores better than the truth. Default POSITION_WEIGHT (0.3); 0: no prior,
     the fit of earlier versions.
+    coarse_race: a fit from a landmarks start also searches from the coarse start, each search on half the
+    budget left after the starts, and the lower plain objective summed over every camera wins
+    (:func:`_coarse_race`): "untrusted" only where every camera whose landmarks the start was fitted to
+    sees the start's face at SLANT_NONE_DEG or more (the landmarker's points are not trusted there, and
+    on noisy, cluttered studio frames they put profiles on the wrong side or 15 degrees short), "always"
+    for every landmarks start, "never" (COARSE_RACE, the default) one search from the landmarks start.
+    A coarse start on the other side than the landmarks start does not race.
+    anchor_one_camera: the landmark anchor (``landmark_weight``) only for a fit on two or more cameras whose
+    landmarks start rests on one camera's points (the other cameras found no face, or theirs were left out
+    as outliers); False: for every landmarks start. On the studio sweep 18 of 20 failed frame fits (4
+    streams, seeds 0-2, 25 and 40 degrees) had the face found in one camera only (5.3 % of such fits failed,
+    0.35 % of the others), and there neither the anchor (the camera sees the face at 40-60 degrees and is
+    barely trusted) nor the position prior (some camera within 60 degrees) holds the search.
     """
 
     mode: str = "moaam"
@@ -158,6 +182,8 @@ class FitSettings:
     race_deg: tuple[float, ...] = RACE_DEG
     position_weight: float = POSITION_WEIGHT
     position_sigma: float = POSITION_SIGMA_M
+    coarse_race: str = COARSE_RACE
+    anchor_one_camera: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in FIT_MODES:
@@ -184,6 +210,8 @@ class FitSettings:
         if not all(np.isfinite(d) and abs(d) < 90.0 for d in self.race_deg):
             raise UsageError(f"race_deg must be yaw offsets in degrees between -90 and 90, got "
                              f"{self.race_deg!r}")
+        if self.coarse_race not in COARSE_RACES:
+            raise UsageError(f"coarse_race must be one of {COARSE_RACES}, got {self.coarse_race!r}")
         if int(self.pixel_step) < 1:
             raise UsageError(f"the pixel step must be a positive integer, got {self.pixel_step}")
         if not (self.highpass is None or self.highpass == "auto"
@@ -263,6 +291,8 @@ def fit_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], *,
     begin, moved = _start(problem, settings, rng, box, prior, seed_sigma, landmarks)
     if settings.race_deg and prior is None and box is None and begin.half_width is not None:
         return _race(problem, settings, begin, rng, t0, moved)
+    if _races_coarse(settings, begin, prior, box, problem.tables.n_params, problem.cameras):
+        return _coarse_race(problem, settings, begin, rng, t0, moved)
     run = _search(problem, settings, begin, rng)
     return _result(problem, settings, begin, run, t0, moved)
 
@@ -308,6 +338,46 @@ def _race(problem: _Problem, settings: FitSettings, begin: Start, rng: np.random
     first = _start_x(begin, settings.pop_size)
     return replace(best, warps=spent, seconds=time.perf_counter() - t0, start_x=first,
                    start_pose=None if first is None else first[n_c:n_c + 6])
+
+
+def _races_coarse(settings: FitSettings, begin: Start, prior, box, n_c: int, cameras) -> bool:
+    """Whether a fit races its landmarks start against the coarse start (FitSettings.coarse_race): "always"
+    for any landmarks start; "untrusted" where no camera whose landmarks the start was fitted to sees the
+    start's face within SLANT_NONE_DEG (where the landmark anchor would trust none of them)."""
+    if settings.coarse_race == "never" or prior is not None or box is not None or begin.landmarks is None:
+        return False
+    if settings.coarse_race == "always":
+        return True
+    found = [k for k, lm in enumerate(begin.landmarks) if lm is not None]
+    slants = np.abs(_start_slants(begin, n_c, cameras))
+    return bool(found) and bool(np.all(slants[found] >= SLANT_NONE_DEG))
+
+
+def _coarse_race(problem: _Problem, settings: FitSettings, begin: Start, rng: np.random.Generator, t0: float,
+                 moved: str) -> FitResult:
+    """A landmarks start raced against the coarse start (FitSettings.coarse_race): one search from each,
+    each on half the budget left after both starts; the lower plain objective summed over every camera
+    wins (ties: the landmarks start's). A coarse start turned to the other side than the landmarks start
+    does not race (one search from the landmarks start on what is left of the budget). The warps of the
+    starts and of every search are counted."""
+    coarse = start.coarse_start(problem.model, problem.tables, problem.raw_images, problem.cameras, rng,
+                                c_sigmas=settings.init_c_sigmas, search_tables=problem.search_tables,
+                                search_images=problem.search_images, min_visible=settings.min_visible,
+                                kernel=settings.kernel, detrend=settings.detrend)
+    yaw = problem.tables.n_params + YAW_GENE
+    if np.sign(np.atleast_2d(coarse.seed)[0, yaw]) != np.sign(np.atleast_2d(begin.seed)[0, yaw]):
+        # the other side: at a profile the coarse match mistakes the sides, and its mirror can win the race
+        run = _search(problem, settings, replace(begin, warps=begin.warps + coarse.warps), rng)
+        return _result(problem, settings, begin, run, t0, moved)
+    share = max((problem.budget - begin.warps - coarse.warps) // 2, settings.pop_size * len(problem.cameras))
+    sub = replace(problem, budget=int(share))
+    best, spent = None, begin.warps + coarse.warps
+    for cand in (replace(begin, warps=0), replace(coarse, warps=0)):
+        res = _result(sub, settings, cand, _search(sub, settings, cand, rng), t0, moved)
+        spent += res.warps
+        if best is None or float(np.sum(res.errors)) < float(np.sum(best.errors)):
+            best = res
+    return replace(best, warps=spent, seconds=time.perf_counter() - t0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -462,7 +532,9 @@ def _search(problem: _Problem, settings: FitSettings, begin: Start, rng: np.rand
     # the mid-search check: generic fits from a movable start (coarse or landmarks), once, at switch_after
     checkable = settings.reject_flips and begin.half_width is not None
     anchor = None
-    if settings.landmark_weight > 0 and begin.landmarks is not None:
+    if settings.landmark_weight > 0 and begin.landmarks is not None and (
+            not settings.anchor_one_camera
+            or (len(begin.landmarks) > 1 and sum(lm is not None for lm in begin.landmarks) == 1)):
         anchor = _anchor(begin, n_c, cameras)
     prior = None
     if settings.position_weight > 0 and begin.landmarks is not None and len(cameras) > 1:
