@@ -50,6 +50,15 @@ three: studio .97/1.0/.124 -> .985/1.0/.125 -> .97/.98/.169; takeo .97/.99/.159 
 .685/.875/.276 -> .79/.86/.28; breakingbad .855/.995/.21 -> .83/.985/.179 -> .92/.995/.156 (CPU per
 frame, mean, of the last against the first: x0.95, x1.04, x0.84, x0.83, x1.11). Left: einstein beyond
 45° in both directions, two-camera fits turned 10-28° past the face whose objective scores as low.
+Competing fits of a frame (the tracked fit, its re-initialisation, the check's refit) are chosen by the
+localiser's landmarks (TrackSettings.pick "landmarks"; ``--pick-by-error``: the paper's, the lower judged
+error), since beyond 45° the objective scores an over-turned fit as low as the truth; on the same heads,
+by the error -> by the landmarks (tracker seed 0, as this bench runs; see facecast.fit.tracker for a
+second seed and photographs held out): studio .97/.98/.169 -> .99/1.0/.113, takeo .99/.99/.130 ->
+.99/.99/.114, lenna .97/1.0/.136 -> .925/.965/.146, einstein .795/.86/.28 -> .895/.965/.241,
+breakingbad .925/.995/.156 -> .965/1.0/.129. Left (einstein, 21 frames over 0.1, 17 of them beyond 45°):
+both competing fits 0.10-0.15 off, the far camera's landmarks 5-9 px out, where the localiser finds no
+face in that camera or one 20-80 px off.
 Prints JSON, asserts nothing.
 """
 
@@ -79,7 +88,9 @@ class EnrolBench:
     truth_enrolment: also track with a model enrolled from the captures' true landmarks;
     two_camera_deg: the tracker's TrackSettings.two_camera_deg (None: the paper's MOO -> SOO switch);
     lost_prior: TrackSettings.lost_prior (False: the paper's restart, a lost track's next frame fitted from
-    scratch); generic_two_camera: TrackSettings.generic_two_camera (needs two_camera_deg)."""
+    scratch); generic_two_camera: TrackSettings.generic_two_camera (needs two_camera_deg); pick:
+    TrackSettings.pick, how a frame's competing fits are chosen ("error": the paper's, the lower judged
+    error; "landmarks": the one closer to the localiser's landmarks)."""
 
     seed: int = 0
     k: int = 28
@@ -97,6 +108,7 @@ class EnrolBench:
     two_camera_deg: float | None = 90.0
     lost_prior: bool = True
     generic_two_camera: bool = True
+    pick: str = "landmarks"
 
 
 def sweep_pose(pivot: np.ndarray, yaw_deg: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -207,18 +219,22 @@ CHECK_EVERY = 5  # with a localiser, every CHECK_EVERY-th tracked frame is check
 
 def bench_track_settings(landmarks: bool, two_camera_deg: float | None = EnrolBench.two_camera_deg,
                          lost_prior: bool = EnrolBench.lost_prior,
-                         generic_two_camera: bool = EnrolBench.generic_two_camera):
+                         generic_two_camera: bool = EnrolBench.generic_two_camera,
+                         pick: str = EnrolBench.pick):
     """The tracker's settings: tracked fits on both cameras at every yaw (``two_camera_deg``; None: the
     paper's MOO -> SOO switch); a lost track's result still seeds the next frame's tracked search, beside
     the re-initialising generic fit (``lost_prior``; False: the next frame from scratch), those generic
     fits on both cameras where ``generic_two_camera`` (only where the tracked ones are, two_camera_deg);
-    with a localiser, re-initialisations from its landmarks and a check of the track against them every
-    CHECK_EVERY frames (facecast.fit.tracker.TrackSettings.check_every)."""
+    with a localiser, re-initialisations from its landmarks, a check of the track against them every
+    CHECK_EVERY frames (facecast.fit.tracker.TrackSettings.check_every), and competing fits chosen by
+    ``pick`` (without one, by the error)."""
     from facecast.fit.tracker import TrackSettings
 
     track = TrackSettings(two_camera_deg=two_camera_deg, lost_prior=lost_prior,
                           generic_two_camera=generic_two_camera and two_camera_deg is not None)
-    return replace(track, generic_init="landmarks", check_every=CHECK_EVERY) if landmarks else track
+    if not landmarks:
+        return track
+    return replace(track, generic_init="landmarks", check_every=CHECK_EVERY, pick=pick)
 
 
 def track_performance(cfg: EnrolBench, model, perf, centres, cameras, centre,
@@ -233,7 +249,7 @@ def track_performance(cfg: EnrolBench, model, perf, centres, cameras, centre,
 
     tables = KernelTables.from_model(model)
     track = bench_track_settings(localiser is not None, cfg.two_camera_deg, cfg.lost_prior,
-                                 cfg.generic_two_camera)
+                                 cfg.generic_two_camera, cfg.pick)
     trng = np.random.default_rng([cfg.seed, 903])
     gm, gx, nme, ms, cpu, CG, reinit, restarted, prior = [], [], [], [], [], [], 0, 0, None
     with Progress(len(perf), "tracking", quiet=cfg.quiet) as bar:
@@ -337,7 +353,7 @@ def run_enrol(cfg: EnrolBench, photo_gamer=None) -> dict:
     out: dict = {"seed": cfg.seed, "k": cfg.k, "hdb_frames": cfg.hdb_frames, "frames": cfg.frames,
                  "budget_warps": cfg.budget_warps, "localiser": cfg.localiser,
                  "two_camera_deg": cfg.two_camera_deg, "lost_prior": cfg.lost_prior,
-                 "generic_two_camera": cfg.generic_two_camera,
+                 "generic_two_camera": cfg.generic_two_camera, "pick": cfg.pick,
                  "photo": None if cfg.photo is None else str(Path(cfg.photo).name)}
     with tempfile.TemporaryDirectory(prefix="facecast-bench-enrol-") as tmp:
         for name, head in gamers.items():
@@ -385,6 +401,10 @@ def enrol(parser: argparse.ArgumentParser):
     parser.add_argument("--generic-switch", action="store_true",
                         help="the tracker's re-initialising generic fits take the paper's MOO -> SOO switch "
                              "(default: they stay on both cameras; always with --paper-switch)")
+    parser.add_argument("--pick-by-error", action="store_true",
+                        help="the paper's choice between a frame's competing fits (tracked, re-initialised, "
+                             "the check's refit): the lower error (default: the one closer to the "
+                             "localiser's landmarks)")
 
     def run(args) -> int:
         if args.pts is not None and args.photo is None:
@@ -395,7 +415,8 @@ def enrol(parser: argparse.ArgumentParser):
                          truth_enrolment=args.truth_enrolment,
                          two_camera_deg=None if args.paper_switch else EnrolBench.two_camera_deg,
                          lost_prior=not args.restart_from_scratch,
-                         generic_two_camera=not (args.generic_switch or args.paper_switch))
+                         generic_two_camera=not (args.generic_switch or args.paper_switch),
+                         pick="error" if args.pick_by_error else EnrolBench.pick)
         emit(run_enrol(cfg), args.json)
         return 0
 

@@ -188,3 +188,41 @@ def test_the_service_through_the_loop_publishes_no_late_restart(small_enrolment,
     assert stats.withheld == 1 and stats.frames == 2 == len(service.bus.puts)
     stamps = [decode_frame(payload, service.ranges).capture_time for _, payload in service.bus.puts]
     assert stamps == [0.8, 1.6]
+
+
+def test_the_service_follows_turned_faces_unless_asked_for_the_papers_tracker(small_enrolment, frames):
+    import argparse
+
+    from facecast.fit.fitter import FitResult
+    from facecast.fit.tracker import follow_settings
+    from services.analyzer.main import analyzer, tracker_settings
+    from services.analyzer.service import TrackerSettings
+
+    cameras = frames[0].cameras
+    spy = CountingLocaliser(frames)
+
+    def service(**kw):
+        return AnalyzerService(MemoryBus(), "lobby", "gamer1", small_enrolment.profile, cameras,
+                               np.random.default_rng(3), settings=TrackerSettings(**kw), localiser=spy)
+
+    follow, paper = service(), service(paper_tracker=True)
+    assert follow.track_settings == follow_settings(TrackSettings(), landmarks=True)
+    assert (follow.track_settings.pick, follow.track_settings.two_camera_deg) == ("landmarks", 90.0)
+    assert paper.track_settings == TrackSettings(generic_init="landmarks")  # the paper's, from landmarks
+    plain = AnalyzerService(MemoryBus(), "lobby", "gamer1", small_enrolment.profile, cameras,
+                            np.random.default_rng(3), localiser=None)
+    assert plain.track_settings == follow_settings(TrackSettings(), landmarks=False)
+    assert plain.track_settings.pick == "error" and plain.track_settings.generic_init == "coarse"
+    # A lost result: the follow path tracks on from it, the paper's fits the next frame from scratch.
+    n = len(cameras)
+    lost = FitResult(C=np.zeros(small_enrolment.profile.gamer_model.n_params), P=np.zeros(6),
+                     landmarks=np.zeros((n, 68, 2)), visible=np.ones((n, 68), bool), errors=np.full(n, 2.0),
+                     mode="moaam", region="R1", cameras_used=tuple(range(n)), warps=0, generations=0,
+                     seconds=0.0)
+    assert follow.next_prior(lost) is lost and paper.next_prior(lost) is None
+    assert follow.frame(0, _captures(frames)[0], lost).mode == "lost"  # still published as lost
+    parser = argparse.ArgumentParser()
+    analyzer(parser)
+    base = ["--player", "p1", "--synthetic"]
+    assert tracker_settings(parser.parse_args(base + ["--paper-tracker"])).paper_tracker
+    assert not tracker_settings(parser.parse_args(base)).paper_tracker

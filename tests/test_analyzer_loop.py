@@ -213,3 +213,17 @@ def test_withhold_is_only_for_late_fits_from_scratch():
     assert not withhold(tracked, restarted, 0.2, 0.1, 2, 2)  # two in a row already
     assert not withhold(tracked, tracked, 5.0, 0.1, 0, 2)  # a slow tracked fit is published
     assert not withhold(None, Fit(0, None), 5.0, None, 0, 2)  # switched off
+
+
+def test_next_prior_decides_what_seeds_the_next_step():
+    priors = []
+
+    def step(capture, prior):
+        priors.append(None if prior is None else prior.value)
+        return FakeResult(capture.index, "moaam")
+
+    # the service's next_prior says result 1 was lost; "lost" modes are then not the loop's to judge
+    stats = run_loop(_captures(4), step, lambda *a: None,
+                     next_prior=lambda res: None if res.value == 1 else res)
+    assert priors == [None, 0, None, 2]
+    assert stats.frames == 4

@@ -85,9 +85,14 @@ def test_the_bench_tracks_on_both_cameras_unless_asked_for_the_papers_switch():
     assert not parser.parse_args([]).paper_switch
     assert parser.parse_args(["--restart-from-scratch"]).restart_from_scratch
     assert parser.parse_args(["--generic-switch"]).generic_switch
+    assert parser.parse_args(["--pick-by-error"]).pick_by_error
+    assert bench_track_settings(True).pick == "landmarks" == EnrolBench.pick
+    assert bench_track_settings(True, pick="error").pick == "error"
+    assert bench_track_settings(False).pick == "error"  # no localiser: the error decides
     with pytest.raises(UsageError, match="--pts goes with --photo"):
         run(parser.parse_args(["--pts", "x.pts"]))
     # the paper's tracker stays reachable: its settings are TrackSettings' defaults
-    paper = bench_track_settings(True, None, lost_prior=False, generic_two_camera=False)
-    assert (paper.two_camera_deg, paper.lost_prior, paper.generic_two_camera) == (None, False, False)
+    paper = bench_track_settings(True, None, lost_prior=False, generic_two_camera=False, pick="error")
+    assert (paper.two_camera_deg, paper.lost_prior, paper.generic_two_camera, paper.pick) == \
+        (None, False, False, "error")
     assert not bench_track_settings(True, None).generic_two_camera  # the paper's switch for every fit

@@ -354,3 +354,22 @@ def test_a_turned_photo_gives_a_truer_frontal_face_through_its_pose(turned_photo
         # the inner face of the photo-real head against the photographed head's own, seen frontally
         diffs[pose] = float(np.mean(np.abs(view.image.astype(float) - front.astype(float))[inner]))
     assert diffs[True] < 0.9 * diffs[False], diffs
+
+
+def test_the_gamer_command_maps_through_the_pose_it_is_asked_for(turned_photo, tmp_path, capsys):
+    (image, points), _ = turned_photo
+    cv2.imwrite(str(tmp_path / "turned.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    write_pts(tmp_path / "turned.pts", points)
+    heads = {}
+    for name, extra in (("default", []), ("frontal", ["--pose", "none", "--no-mirror"])):
+        code = cli.main(["studio", "gamer", "--photo", str(tmp_path / "turned.png"), "--pts",
+                         str(tmp_path / "turned.pts"), "--out", str(tmp_path / name), "--quiet", *extra])
+        assert code == 0, capsys.readouterr().err
+        heads[name] = load_gamer(tmp_path / name)
+    assert (heads["default"].settings.pose, heads["default"].settings.mirror) == (PhotoSettings.pose, True)
+    assert (heads["frontal"].settings.pose, heads["frontal"].settings.mirror) == ("none", False)
+    assert not np.array_equal(heads["default"].head.texture, heads["frontal"].head.texture)
+    with pytest.raises(SystemExit):  # refused by the parser, before anything is built
+        cli.main(["studio", "gamer", "--photo", str(tmp_path / "turned.png"), "--out", str(tmp_path / "x"),
+                  "--pose", "sideways"])
+    assert "sideways" in capsys.readouterr().err and not (tmp_path / "x").exists()

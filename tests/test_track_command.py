@@ -128,3 +128,16 @@ def test_track_errors_clearly(scene, capsys, tmp_path, case, needle):
     code, _, err = _run([*args, *model], capsys)
     assert code == 2 and needle in err and "Traceback" not in err
     assert not (tmp_path / "o" / "pose.csv").exists()
+
+
+def test_track_follows_turned_faces_unless_asked_for_the_papers_tracker():
+    from facecast.fit.tracker import TrackSettings, follow_settings
+    from services.analyzer.track import command_track_settings
+
+    located = command_track_settings(True)
+    assert located == follow_settings(TrackSettings(generic_init="landmarks", check_every=5), landmarks=True)
+    assert located.pick == "landmarks" and located.lost_prior and located.two_camera_deg == 90.0
+    assert command_track_settings(False) == follow_settings(TrackSettings())
+    assert command_track_settings(False).pick == "error"
+    assert command_track_settings(True, paper=True) == TrackSettings(generic_init="landmarks", check_every=5)
+    assert command_track_settings(False, paper=True) == TrackSettings()

@@ -17,6 +17,8 @@ from .objective import KernelTables
 from .start import SearchBox, search_box
 from .switch import YAW_GENE, decide
 
+PICKS = ("error", "landmarks")  # TrackSettings.pick
+
 
 @dataclass(frozen=True)
 class TrackSettings:
@@ -82,7 +84,28 @@ class TrackSettings:
     their whole budget (needs ``two_camera_deg``, by which they are judged); False (the default): the
     paper's switch. Why: a switched generic fit of a turned face carries the near camera alone and leaves
     the far one 7-12 px off (einstein and breakingbad beyond 45°), where a fit from the true landmarks
-    holds both within 4 px. See bench enrol's figures in its module for both settings."""
+    holds both within 4 px. See bench enrol's figures in its module for both settings.
+    pick: how the competing fits of one frame are chosen: the tracked fit against its re-initialisation
+    (a lost track) and against the check's refit from the localiser's landmarks. "error" (the default,
+    the paper's): the lower :func:`judged_error`, and the check's refit only where it is not lost;
+    "landmarks": where the localiser finds the face (``locate``), the one closer to its landmarks
+    (:func:`disagreement`), else by the error. Why: beyond 45° of yaw the objective cannot tell a
+    good fit from one turned 10-25° too far (on the photo-real einstein gamer, bench enrol: both score
+    0.9-1.0 on the near camera, the wrong one often lower), and there every result counts as lost, so
+    the check's refit was never kept; the localiser's landmarks in the near camera, 4-5 px off, still
+    tell them apart: of 121 frames with two fits, 80 picked by the error were within GTE_mean 0.1, 97
+    picked by the landmarks (110 had one within). bench enrol (``follow_settings`` and a check every 5th
+    frame, 200 frames; tracker seeds 0, 1, 2), fraction within GTE_mean 0.1 / GTE_max 0.2, "error" ->
+    "landmarks": einstein .795/.86 -> .895/.965, .77/.885 -> .865/.955, .82/.89 -> .875/.93; the plain
+    studio gamer .97/.98 -> .99/1.0, .985/.99 -> 1.0/.995, .975/.995 -> .985/1.0; lenna .97/1.0 ->
+    .925/.965, .985/1.0 -> .995/1.0, .96/.995 -> .98/.995; breakingbad .925/.995 -> .965/1.0, .945/.995
+    -> .96/.99; takeo .99/.99 -> .99/.99, .985/.99 -> .995/1.0; photographs never looked at while
+    choosing (seeds 0, 1): astronaut .975/.98 -> .995/1.0, .97/.98 -> .975/.99; biden .67/.92 ->
+    .785/.975, .66/.92 -> .755/.965; obama3 .95/.965 -> .945/1.0, .975/.995 -> .98/.995.
+    Where it loses (lenna, seed 0: 15 frames over 0.1 against 6) the track's far camera was 8-12 px out
+    for a few frames running, its error under ``lost_error``, so that no fit competed there.
+    With ``generic_init`` "landmarks" the localiser runs no more often (a lost frame's re-initialisation
+    needs its landmarks anyway)."""
 
     budget_warps: int = 400
     pop_size: int = 20
@@ -101,8 +124,11 @@ class TrackSettings:
     refine_iter: int = 0
     generic_two_camera: bool = False
     lost_prior: bool = False
+    pick: str = "error"
 
     def __post_init__(self) -> None:
+        if self.pick not in PICKS:
+            raise UsageError(f"pick must be one of {', '.join(PICKS)}, got {self.pick!r}")
         if self.check_every < 0 or not self.check_tol > 0:
             raise UsageError(f"check_every must be >= 0 and check_tol > 0, got {self.check_every}, "
                              f"{self.check_tol}")
@@ -114,6 +140,20 @@ class TrackSettings:
         if self.generic_two_camera and deg is None:
             raise UsageError("generic_two_camera needs two_camera_deg (it says how a turned two-camera fit "
                              "is judged)")
+
+
+FOLLOW_TWO_CAMERA_DEG = 90.0  # follow_settings' two_camera_deg: every camera at every yaw
+
+
+def follow_settings(settings: TrackSettings = TrackSettings(), landmarks: bool = False) -> TrackSettings:
+    """``settings`` on the path that follows turned faces best in bench enrol (200 frames sweeping yaw
+    ±60° on photo-real and plain studio gamers): tracked and re-initialising fits on every camera at every
+    yaw (``two_camera_deg`` FOLLOW_TWO_CAMERA_DEG, ``generic_two_camera``), a lost result still seeding
+    the next frame (``lost_prior``, :func:`next_prior`), and, with a localiser (``landmarks``),
+    re-initialisations from its landmarks and a frame's competing fits chosen by them (``generic_init``
+    and ``pick`` "landmarks"). The other fields are kept. TrackSettings' own defaults are the paper's."""
+    out = replace(settings, two_camera_deg=FOLLOW_TWO_CAMERA_DEG, lost_prior=True, generic_two_camera=True)
+    return replace(out, generic_init="landmarks", pick="landmarks") if landmarks else out
 
 
 def check_due(settings: TrackSettings, frame: int) -> bool:
@@ -212,6 +252,13 @@ def track_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], 
             return fit_frame(model, images, cameras, rng=rng, settings=fit, tables=tables)
         return fit_frame(model, images, cameras, rng=rng, settings=fit, tables=tables, landmarks=found())
 
+    def preferred(a: FitResult, b: FitResult) -> bool:  # whether b is kept over a (settings.pick)
+        if settings.pick == "landmarks":
+            da, db = disagreement(a.landmarks, found()), disagreement(b.landmarks, found())
+            if np.isfinite(da) and np.isfinite(db):
+                return db < da
+        return judged_error(b, cameras, settings) < judged_error(a, cameras, settings)
+
     if prior is None:
         return generic_fit()
     c_std = np.asarray(model.c_std, dtype=np.float64)
@@ -238,11 +285,12 @@ def track_frame(model, images: Sequence[np.ndarray], cameras: Sequence[Camera], 
         again = generic_fit("landmarks")
         total = replace(res, warps=res.warps + again.warps, seconds=res.seconds + again.seconds)
         better = disagreement(again.landmarks, found()) < off
-        if not (judged_error(again, cameras, settings) <= settings.lost_error and better):
+        sound = settings.pick == "landmarks" or judged_error(again, cameras, settings) <= settings.lost_error
+        if not (sound and better and np.all(np.isfinite(again.x))):
             return total
         return replace(again, warps=total.warps, seconds=total.seconds, reinitialised=True)
     again = generic_fit()
-    if judged_error(again, cameras, settings) >= judged_error(res, cameras, settings):
+    if not preferred(res, again):
         return replace(res, warps=res.warps + again.warps, seconds=res.seconds + again.seconds)
     return replace(again, warps=res.warps + again.warps, seconds=res.seconds + again.seconds,
                    reinitialised=True)

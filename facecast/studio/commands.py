@@ -329,21 +329,23 @@ def gamer_head(args):
 
 
 def gamer(parser: argparse.ArgumentParser):
+    from .photo import add_photo_pose_arguments
+
     parser.add_argument("--photo", type=Path, required=True, help="a photograph of a face, frontal")
     parser.add_argument("--pts", type=Path, default=None,
                         help="its 68 iBUG points (default: found by the real-face localiser)")
     parser.add_argument("--out", type=Path, required=True, help="the gamer folder to write")
     parser.add_argument("--localiser", default="auto", help="real-face localiser backend (default auto)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the procedural parts (default 0)")
+    add_photo_pose_arguments(parser)
     parser.add_argument("--preview", action="store_true",
                         help="also write preview.png: the head frontal, turned and with closed eyes")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
     def run(args) -> int:
-        from .photo import PhotoSettings, gamer_from_photo, save_gamer
+        from .photo import gamer_from_photo, photo_settings, save_gamer
 
-        g = gamer_from_photo(args.photo, args.pts, PhotoSettings(seed=args.seed, localiser=args.localiser),
-                             quiet=args.quiet)
+        g = gamer_from_photo(args.photo, args.pts, photo_settings(args), quiet=args.quiet)
         out = save_gamer(g, args.out)
         if args.preview:
             _atomic_png(out / "preview.png", gamer_preview(g.head))

@@ -98,6 +98,23 @@ class PhotoSettings:
             raise UsageError(f"facing must be (lo, hi) with -1 <= lo < hi <= 1, got {self.facing}")
 
 
+def add_photo_pose_arguments(parser) -> None:
+    """--pose {none,yaw,full} and --no-mirror: how the photograph is mapped onto the head
+    (PhotoSettings.pose, PhotoSettings.mirror)."""
+    parser.add_argument("--pose", choices=POSES, default=PhotoSettings.pose,
+                        help="map the photo through the photographed head's pose: yaw (its turn and roll, "
+                             "the default), full (with its pitch) or none (as if it were frontal)")
+    parser.add_argument("--no-mirror", action="store_true",
+                        help="fill the side the photo does not see from the procedural skin only, not from "
+                             "its mirror image across the face's midline")
+
+
+def photo_settings(args) -> PhotoSettings:
+    """PhotoSettings from parsed arguments: ``seed``, ``localiser`` and those of
+    :func:`add_photo_pose_arguments`."""
+    return PhotoSettings(seed=args.seed, localiser=args.localiser, pose=args.pose, mirror=not args.no_mirror)
+
+
 # ---------------------------------------------------------------- reading the photograph
 
 def read_photo(path: str | os.PathLike) -> np.ndarray:

@@ -89,7 +89,8 @@ def run_loop(source: Iterable[Capture], step: Callable[[Capture, Any], Any],
              on_frame: Callable[[int, Capture, Any], None] | None = None,
              restart_max_age: float | None = None, max_withheld: int = 2,
              fresh_within: float = 0.01,
-             clock: Callable[[], float] = time.time) -> LoopStats:
+             clock: Callable[[], float] = time.time,
+             next_prior: Callable[[Any], Any] | None = None) -> LoopStats:
     """Run until the source ends, ``stop`` is set or ``max_frames`` were sent.
 
     step(capture, previous_result) -> result (a FitResult: has ``mode``); send(seq, capture, result)
@@ -101,6 +102,9 @@ def run_loop(source: Iterable[Capture], step: Callable[[Capture, Any], Any],
     loop got it, once, so that the fit seeded by the withheld result starts on a frame just taken
     (the next one) rather than on one up to a frame interval old; a skipped capture is counted
     (``LoopStats.skipped``). clock: the clock of the captures' stamps (``Capture.capture_time``).
+    next_prior(result) -> what seeds the next step after a published result (the service's
+    :meth:`~services.analyzer.service.AnalyzerService.next_prior`); None: the result, or None where its
+    ``mode`` is "lost".
     """
     start = time.monotonic()
     last_log = start
@@ -149,7 +153,10 @@ def run_loop(source: Iterable[Capture], step: Callable[[Capture, Any], Any],
             continue
         in_a_row = 0
         modes[mode] += 1
-        prior = None if mode == "lost" else result
+        if next_prior is not None:
+            prior = next_prior(result)
+        else:
+            prior = None if mode == "lost" else result
         t1 = time.perf_counter()
         send(seq, capture, result)
         send_ms.append((time.perf_counter() - t1) * 1000.0)

@@ -127,6 +127,11 @@ def analyzer(parser):
                         help="publish the result of every fit from scratch (first frame, lost "
                              "track), late as it is (default: one whose frame is over 100 ms old "
                              "when it ends seeds the tracked fit of the newest frame instead)")
+    parser.add_argument("--paper-tracker", action="store_true",
+                        help="track as the paper does (the MOO -> SOO switch, a lost track's next frame "
+                             "from scratch, competing fits chosen by the error) instead of on every "
+                             "camera with the lost result as the next frame's prior and, with a localiser, "
+                             "competing fits chosen by its landmarks")
     parser.add_argument("--no-warm", action="store_true",
                         help="do not fit one frame before streaming (the stream's first fit then "
                              "also loads the fitting kernels and the localiser)")
@@ -191,7 +196,8 @@ def analyzer(parser):
                               flush=True)
                 stats = run_loop(source, signals.wrap(service.step), service.send, stop=stop,
                                  max_frames=args.frames, on_frame=recorder,
-                                 restart_max_age=tracker.restart_max_age)
+                                 restart_max_age=tracker.restart_max_age,
+                                 next_prior=service.next_prior)
                 summary = {"frames": stats.frames, "fps": stats.fps,
                            "fit_ms_median": stats.fit_ms_median,
                            **percentiles("fit_ms", stats.fit_ms),
@@ -205,6 +211,7 @@ def analyzer(parser):
                            "modes": stats.modes,
                            "reinitialised": stats.reinitialised,
                            "localiser": getattr(localiser, "name", "none"),
+                           "tracker": "paper" if tracker.paper_tracker else "follow",
                            "bytes_sent": service.bytes_sent,
                            "bytes_per_frame": service.bytes_sent / max(service.frames_sent, 1)}
                 service.close()
@@ -222,10 +229,11 @@ def analyzer(parser):
 
 
 def tracker_settings(args):
-    """The service's TrackerSettings from the command line (``--budget``, ``--publish-restarts``)."""
+    """The service's TrackerSettings from the command line (``--budget``, ``--publish-restarts``,
+    ``--paper-tracker``)."""
     from .service import TrackerSettings
 
-    tracker = TrackerSettings(budget_warps=args.budget)
+    tracker = TrackerSettings(budget_warps=args.budget, paper_tracker=args.paper_tracker)
     return replace(tracker, restart_max_age=None) if args.publish_restarts else tracker
 
 

@@ -44,13 +44,22 @@ class TrackerSettings:
 
     restart_max_age: a result fitted from scratch (the first frame, a re-initialisation) whose
     frame is older than this (s) when its fit ends is not published; it seeds the tracked fit of
-    the newest frame, which is (:func:`services.analyzer.loop.run_loop`; None: publish it, late)."""
+    the newest frame, which is (:func:`services.analyzer.loop.run_loop`; None: publish it, late).
+
+    paper_tracker: track as the paper does (facecast.fit.tracker.TrackSettings' defaults: the MOO -> SOO
+    switch, a lost track's next frame fitted from scratch, competing fits chosen by the error) instead of
+    :func:`facecast.fit.tracker.follow_settings`, the path bench enrol measures best on turned faces
+    (200 frames sweeping yaw ±60°, localiser checks every 5th frame, fraction within GTE_mean 0.1 /
+    GTE_max 0.2, paper's -> follow: the plain studio gamer .97/.995 -> .99/1.0, photo-real takeo
+    .875/.98 -> .99/.99, einstein .595/.865 -> .895/.965). On the demo's performance (yaw ±20°, 250
+    frames, nothing lost) both give the same fits. Either way a track is judged lost by ``lost_error``."""
 
     lost_error: float = 0.75
     mode: str = "moaam"
     depth: bool = True
     budget_warps: int | None = None
     restart_max_age: float | None = 0.1
+    paper_tracker: bool = False
 
 
 class AnalyzerService:
@@ -59,7 +68,9 @@ class AnalyzerService:
     profile: an enroll PlayerProfile (its gamer model is the person-specific AAM); cameras: the
     calibrated rig cameras in the order of the source's images; localiser: a facecast.locate Localiser,
     or None. With one, a lost track is fitted again from the landmarks it finds in that frame's images
-    (the tracker's ``generic_init="landmarks"``); without one, from the coarse start.
+    (the tracker's ``generic_init="landmarks"``); without one, from the coarse start. track_settings:
+    the tracker's settings as given (None: ``lost_error`` from ``settings`` on the path
+    ``settings.paper_tracker`` picks). :meth:`next_prior` says what seeds the next frame.
     """
 
     def __init__(self, bus, session: str, player: str, profile, cameras, rng: np.random.Generator,
@@ -67,7 +78,7 @@ class AnalyzerService:
         from dataclasses import replace
 
         from facecast.fit.objective import KernelTables
-        from facecast.fit.tracker import TrackSettings
+        from facecast.fit.tracker import TrackSettings, follow_settings
 
         self.bus = bus
         self.session = session
@@ -78,7 +89,11 @@ class AnalyzerService:
         self.names = tuple(c.name for c in self.cameras)
         self.rng = rng
         self.settings = settings
-        self.track_settings = track_settings or TrackSettings(lost_error=settings.lost_error)
+        if track_settings is None:
+            track_settings = TrackSettings(lost_error=settings.lost_error)
+            if not settings.paper_tracker:
+                track_settings = follow_settings(track_settings, landmarks=localiser is not None)
+        self.track_settings = track_settings
         if settings.budget_warps is not None:
             self.track_settings = replace(self.track_settings, budget_warps=settings.budget_warps)
         self.localiser = localiser
@@ -110,6 +125,13 @@ class AnalyzerService:
         return track_frame(self.model, gray, self.cameras, prior, rng=self.rng,
                            settings=self.track_settings, mode=self.settings.mode, tables=self.tables,
                            depth=self.settings.depth, locate=locate, check=check)
+
+    def next_prior(self, result):
+        """What seeds the next frame's fit after ``result`` was published: the result, or None (fit it
+        from scratch) where the tracker's settings say so (facecast.fit.tracker.next_prior)."""
+        from facecast.fit.tracker import next_prior
+
+        return next_prior(result, self.cameras, self.track_settings)
 
     def warm(self, capture: Capture) -> float:
         """Fit ``capture`` from scratch once and forget the result; returns its seconds (wall).

@@ -3,8 +3,11 @@ the landmarks per frame and camera, the pose per frame, and the videos with the 
 
 The model is the player's person-specific one when ``--player`` names an enrolled profile, else the
 generic model (``--model`` or the one enrolment builds and caches). Each frame is fitted by the tracker
-(:func:`facecast.fit.tracker.track_frame`), around the previous frame's result, and from scratch when the
-face is lost.
+(:func:`facecast.fit.tracker.track_frame`), around the previous frame's result, and again from scratch when
+the face is lost, on the tracker's path for turned faces (:func:`facecast.fit.tracker.follow_settings`: every
+camera at every yaw, a lost result still the next frame's prior, with ``--backend`` the competing fits
+chosen by the localiser's landmarks), or with ``--paper-tracker`` the paper's (a lost track's next frame
+from scratch).
 """
 
 from __future__ import annotations
@@ -99,7 +102,7 @@ def track_videos(model, videos: Sequence[Path], cameras: Sequence[Camera], out: 
     videos, are UsageErrors; a video that cannot be opened a DataError.
     """
     from facecast.fit.objective import KernelTables
-    from facecast.fit.tracker import TrackSettings, check_due, is_lost, track_frame
+    from facecast.fit.tracker import TrackSettings, check_due, is_lost, next_prior, track_frame
 
     videos = [Path(v) for v in videos]
     if len(videos) != len(cameras):
@@ -156,7 +159,7 @@ def track_videos(model, videos: Sequence[Path], cameras: Sequence[Camera], out: 
                     writer.write(cv2.cvtColor(row, cv2.COLOR_RGB2BGR))
                     reinit += int(res.reinitialised)
                     ms.append(res.seconds * 1e3)
-                    prior = None if lost else res
+                    prior = next_prior(res, cameras, settings)
                     n += 1
                     bar.advance()
             finally:
@@ -203,6 +206,16 @@ def load_track_model(player: str | None, profiles: Path | None, model_path: Path
                                      s.generic_seed, progress=lambda i: bar.advance())
 
 
+def command_track_settings(landmarks: bool, paper: bool = False):
+    """`facecast track`'s TrackSettings: with a localiser (``landmarks``) re-initialisations from its
+    landmarks and a check of the track against them every 5th frame; on the path for turned faces
+    (facecast.fit.tracker.follow_settings) unless ``paper``."""
+    from facecast.fit.tracker import TrackSettings, follow_settings
+
+    settings = TrackSettings(generic_init="landmarks", check_every=5) if landmarks else TrackSettings()
+    return settings if paper else follow_settings(settings, landmarks=landmarks)
+
+
 def _localiser_function(backend: str):
     """A function of a frame's images -> per-camera landmarks, by the facecast.locate backend ``backend``."""
     try:
@@ -235,11 +248,13 @@ def track(parser):
                         help="re-initialise a lost track from this real-face localiser's landmarks "
                              "(default: the coarse start)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the fits' random choices")
+    parser.add_argument("--paper-tracker", action="store_true",
+                        help="track as the paper does (the MOO -> SOO switch, a lost track's next frame from "
+                             "scratch, competing fits chosen by the error)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
     def run(args) -> int:
         from facecast.capture.rig import load_rig
-        from facecast.fit.tracker import TrackSettings
         from facecast.studio.rig import make_rig
 
         if args.frames is not None and args.frames < 1:
@@ -262,9 +277,7 @@ def track(parser):
                 raise DataError(f"cannot decode the video file {videos[0]} (is it a video?)")
             cameras = list(make_rig(1, width=w, height=h, names=("camera",)).cameras)
         locate = None if args.backend is None else _localiser_function(args.backend)
-        # With a localiser the track is also checked against its landmarks every 5th frame.
-        settings = (TrackSettings(generic_init="landmarks", check_every=5) if locate is not None
-                    else TrackSettings())
+        settings = command_track_settings(locate is not None, args.paper_tracker)
         model = load_track_model(args.player, args.profiles, args.model, args.quiet)
         rng = np.random.default_rng(args.seed)
         result = track_videos(model, videos, cameras, args.out, rng, settings=settings,
