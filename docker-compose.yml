@@ -40,7 +40,7 @@ services:
     command: ["enroll", "gamer", "--player", "gamer", "--synthetic", "--avatars", "cartoon",
               "--avatars-dir", "/data/avatars", "--profiles", "/data/profiles", "--cache", "/data/cache",
               "--k", "${FACECAST_ENROL_K:-28}", "--hdb-frames", "${FACECAST_ENROL_HDB_FRAMES:-4000}",
-              "--budget", "${FACECAST_ENROL_BUDGET:-6000}", "--follow-frames", "${FACECAST_ENROL_FOLLOW:-200}",
+              "--budget", "${FACECAST_ENROL_BUDGET:-6000}", "--follow-frames", "${FACECAST_ENROL_FOLLOW:-400}",
               "--if-missing", "--quiet"]
 
   analyzer:

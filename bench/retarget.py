@@ -63,7 +63,8 @@ class RetargetBench:
     fit_frames: how many of them also go through the person-specific fit; decoder_frames: a second
     performance on which the stage measurement fits its ideal decoders; avatar_variance, gamer_variance:
     the models' kept variance (None: enrolment's defaults); follow_frames: the enrolment's follow-along
-    performance (None: enrolment's default; 0: the key expressions alone); relabel: the follow-along ATMs
+    performance (None: enrolment's default; 0: the key expressions alone); follow_balanced: its prompts'
+    units dealt in shuffled rounds (enroll.enrolment.follow_along_prompts); relabel: the follow-along ATMs
     learn what the gamer showed (enroll.enrolment.shown_weights), False: what was asked; strip: PNG path
     or None."""
 
@@ -81,6 +82,7 @@ class RetargetBench:
     shape_emphasis: float | None = None
     recentre: bool = True
     follow_frames: int | None = None
+    follow_balanced: bool = True
     relabel: bool = True
     cache: Path | None = None
     strip: Path | None = None
@@ -374,7 +376,8 @@ def run_retarget(cfg: RetargetBench) -> dict:
         shape_weight=base.shape_weight if cfg.shape_weight is None else cfg.shape_weight,
         shape_emphasis=base.shape_emphasis if cfg.shape_emphasis is None else cfg.shape_emphasis,
         recentre=cfg.recentre,
-        follow_frames=base.follow_frames if cfg.follow_frames is None else cfg.follow_frames)
+        follow_frames=base.follow_frames if cfg.follow_frames is None else cfg.follow_frames,
+        follow_balanced=cfg.follow_balanced)
     if settings.follow_frames < 0:
         raise UsageError("--follow-frames must be 0 (off) or more")
     head, style = synthetic_gamer(cfg.seed)
@@ -403,7 +406,8 @@ def run_retarget(cfg: RetargetBench) -> dict:
     # with a generator of its own, so the held-out performance is never trained on.
     follow = None
     if settings.follow_frames > 0:
-        prompts = follow_along_prompts(settings.follow_frames, settings.follow_seed)
+        prompts = follow_along_prompts(settings.follow_frames, settings.follow_seed,
+                                      settings.follow_balanced)
         follow = capture_synthetic_follow(head, style, prompts, np.random.default_rng([cfg.seed, 907]),
                                           cameras, quiet=cfg.quiet)
     sets = ("", FOLLOW) if follow is not None else ("",)
@@ -413,7 +417,8 @@ def run_retarget(cfg: RetargetBench) -> dict:
                  "fps": PERF_FPS, "window_frames": window, "avatar_variance": settings.avatar_variance,
                  "gamer_variance": settings.variance, "shape_weight": settings.shape_weight,
                  "shape_emphasis": settings.shape_emphasis, "recentre": settings.recentre,
-                 "follow_frames": settings.follow_frames, "relabel": cfg.relabel,
+                 "follow_frames": settings.follow_frames, "follow_balanced": settings.follow_balanced,
+                 "relabel": cfg.relabel,
                  "default_variant": "/".join(default),
                  "selectors": {}, "avatars": {}}
     hdb = load_or_build_human(cache, cfg.hdb_frames, settings.hdb_seed, variance=settings.hdb_variance)
@@ -641,6 +646,9 @@ def retarget(parser):
     parser.add_argument("--follow-frames", type=int, default=None,
                         help="frames of enrolment's follow-along performance the ATMs also learn from "
                              "(default: enrolment's; 0: the key expressions alone)")
+    parser.add_argument("--follow-unbalanced", action="store_true",
+                        help="the follow-along's units drawn independently for each expression, not dealt in "
+                             "shuffled rounds (enrolment's follow-along before)")
     parser.add_argument("--asked-labels", action="store_true",
                         help="the follow-along ATMs learn the asked-for expressions, not those the gamer "
                              "showed (enrolment before the read-back)")
@@ -657,6 +665,7 @@ def retarget(parser):
                             avatar_variance=args.avatar_variance, gamer_variance=args.gamer_variance,
                             shape_weight=args.shape_weight, shape_emphasis=args.shape_emphasis,
                             recentre=not args.no_recentre, follow_frames=args.follow_frames,
+                            follow_balanced=not args.follow_unbalanced,
                             relabel=not args.asked_labels, cache=args.cache, strip=strip, quiet=args.quiet)
         result = run_retarget(cfg)
         result["strip"] = str(strip)

@@ -210,9 +210,9 @@ def gamer(parser):
     parser.add_argument("--budget", type=int, default=None, help="generic MOAAM budget in warps per frame")
     parser.add_argument("--follow-frames", type=int, default=None, metavar="N",
                         help="after the key expressions, the avatar plays a short performance of N frames "
-                             "(25 fps) that the player follows; the ATMs learn from it too (default 200, "
-                             "8 s; 0: the paper's ATM from the key expressions alone). With cameras it needs "
-                             "the --http page; enrolling again from --captures uses the keys alone")
+                             "(25 fps) that the player follows; the ATMs learn from it too (default 400, "
+                             "16 s; 0: the paper's ATM from the key expressions alone). With cameras it "
+                             "needs the --http page; enrolling again from --captures uses the keys alone")
     parser.add_argument("--localiser", default=None, metavar="NAME|none",
                         help="start the generic MOAAM from this real-face localiser's landmarks (auto, "
                              "dlib, mediapipe, ...) or none: the coarse start (default mediapipe where it "
@@ -317,12 +317,12 @@ def gamer(parser):
                 captures = capture_synthetic_keys(head, style, weights, rng, on_key=show)
                 if n_follow:
                     # its own generator: the key captures and the fits draw what they drew without it
-                    follow = capture_synthetic_follow(
-                        head, style, follow_along_prompts(n_follow, settings.follow_seed),
-                        np.random.default_rng([args.seed, 6]), quiet=args.quiet)
+                    prompts = follow_along_prompts(n_follow, settings.follow_seed, settings.follow_balanced)
+                    follow = capture_synthetic_follow(head, style, prompts,
+                                                      np.random.default_rng([args.seed, 6]), quiet=args.quiet)
             else:
-                prompts = follow_along_prompts(n_follow, settings.follow_seed) \
-                    if n_follow and viewer is not None else None
+                prompts = (follow_along_prompts(n_follow, settings.follow_seed, settings.follow_balanced)
+                           if n_follow and viewer is not None else None)
                 captures, follow = _capture_cameras(args, weights, show, avatars[0], prompts, viewer)
                 confirm = (lambda msg: input(msg + " ")) if sys.stdin.isatty() else None
             captures_dir = work / "captures"

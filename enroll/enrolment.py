@@ -56,6 +56,12 @@ FOLLOW_STREAM = 0x666F6C6C
 # frames) this pace beat the trajectories' default pace in 3 of 4 cases (ATM fitted by least squares).
 FOLLOW_HOLD_S = (0.08, 0.3)
 FOLLOW_TRANSITION_S = (0.16, 0.32)
+# Its single-unit and combined expressions deal the units in shuffled rounds, so every unit is shown
+# several times. Drawn independently, 200 frames showed jaw_open in 5 and lip_corner_pull, lip_stretch
+# and lip_pucker in none (> 0.1); those units' ATM columns then rested on a few key expressions and
+# followed their read-back labels closely (one frame's jaw label moved seed 7's error by 0.03; seed 7's
+# true jaw labels alone took it from 0.17 to 0.04).
+FOLLOW_BALANCED = True
 # `facecast enroll gamer` starts the generic fits from this localiser's landmarks where it is installed: on
 # the synthetic gamer (two seeds, 12 key expressions, three key selections) its fitted landmarks were
 # closer to the truth than the coarse start's in every case, at a fifth of the time, and the retargeting
@@ -104,8 +110,12 @@ class EnrolSettings:
     localiser: str | None = None
     # The prompted follow-along performance (FollowAlong) the ATMs also learn from: its length in frames
     # at FOLLOW_FPS (0: the paper's ATM from the key expressions alone) and the seed of its prompts.
-    follow_frames: int = 200
+    # 400 frames (16 s): over seeds 0-3, 5, 7, 9, 11 the balanced follow-along at 200 / 400 frames left
+    # the worst avatar's mean at most 0.144 / 0.104 and met both goals on 5 / 6 seeds (independent draws
+    # at 200: 0.188, 3 seeds); at 400 held-out seeds 4 and 6 meet both too.
+    follow_frames: int = 400
     follow_seed: int = 0
+    follow_balanced: bool = FOLLOW_BALANCED  # follow_along_prompts' balanced
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -190,16 +200,19 @@ def fit_atm(CG: np.ndarray, CA: np.ndarray, method: str = "least_squares", metri
     raise UsageError(f"unknown ATM method {method!r}; choose one of {', '.join(ATM_METHODS)}")
 
 
-def follow_along_prompts(n_frames: int, seed: int = 0) -> np.ndarray:
+def follow_along_prompts(n_frames: int, seed: int = 0, balanced: bool = FOLLOW_BALANCED) -> np.ndarray:
     """The follow-along performance the avatar shows and the gamer imitates: (n_frames, n_aus) weights,
-    consecutive frames at FOLLOW_FPS of a trajectory over every action unit, one-sided ones included."""
+    consecutive frames at FOLLOW_FPS of a trajectory over every action unit, one-sided ones included.
+    balanced: its single-unit and combined expressions deal the units in shuffled rounds
+    (expression_trajectory's ``balanced``); False: independent draws, the follow-along before."""
     from facecast.studio.expressions import ACTION_UNITS, expression_trajectory
 
     if int(n_frames) < 1:
         raise UsageError(f"a follow-along performance needs at least one frame, got {n_frames}")
     rng = np.random.default_rng([FOLLOW_STREAM, int(seed)])
     return np.asarray(expression_trajectory(int(n_frames), rng, fps=FOLLOW_FPS, units=ACTION_UNITS,
-                                            hold_s=FOLLOW_HOLD_S, transition_s=FOLLOW_TRANSITION_S),
+                                            hold_s=FOLLOW_HOLD_S, transition_s=FOLLOW_TRANSITION_S,
+                                            balanced=bool(balanced)),
                       dtype=np.float64)
 
 
@@ -265,9 +278,9 @@ def follow_along_CG(model, follow: FollowAlong, fine_tune: str, rng: np.random.G
     """C_G of each follow-along frame under the gamer model -> (CG (n_kept, m), kept (n_kept,) indices).
 
     fine_tune "truth": from the synthetic gamer's true landmarks, as the key expressions were; otherwise
-    the gamer model tracks the performance as the analyzer will, and frames where the track was lost
+    the gamer model tracks the performance with the tracker, and frames where the track was lost
     (error above the tracker's lost_error, after re-initialising) are left out. track: the tracker's
-    facecast.fit.tracker.TrackSettings (None: its defaults, the analyzer's); shape_emphasis: of the
+    facecast.fit.tracker.TrackSettings (None: its defaults, the paper's tracker); shape_emphasis: of the
     "truth" parameters (gamer.gamer_params)."""
     from facecast.fit.objective import KernelTables
     from facecast.fit.tracker import TrackSettings, track_frame
@@ -337,7 +350,10 @@ def shown_weights(CG: np.ndarray, prompts: np.ndarray, prior_sd: float = SHOWN_P
             Ga = Gm[a]
             M = Ga @ Si @ Ga.T + np.eye(a.size) / prior_sd**2
             b = Ga @ Si @ (X[j] - c0 - P[j] @ Gm)
-            out[j, a] = P[j, a] + np.linalg.solve(M, b)
+            try:
+                out[j, a] = P[j, a] + np.linalg.solve(M, b)
+            except np.linalg.LinAlgError:  # a residual covariance singular to working precision
+                out[j, a] = P[j, a] + np.linalg.lstsq(M, b, rcond=None)[0]
         W = np.clip(out, 0.0, None)
     return W
 

@@ -28,6 +28,7 @@ def test_bench_retarget_small(tmp_path, gamer_actor, enrol_cache):
     # enrolment's default learns from the follow-along; the paper's keys-only ATM is measured beside it
     assert out["follow_frames"] == 12 and out["default_variant"] == "hull+units/truth/least_squares+follow"
     assert out["relabel"] is True  # the follow-along ATMs learn what the gamer showed (shown_weights)
+    assert out["follow_balanced"] is True  # its units dealt in shuffled rounds
     from enroll.gamer import SHAPE_EMPHASIS
 
     assert out["shape_emphasis"] == SHAPE_EMPHASIS and out["recentre"] is True

@@ -209,7 +209,7 @@ def test_shown_weights_on_the_synthetic_gamer(small_enrolment):
 
     head, style = small_enrolment.gamer
     model = small_enrolment.enrolment.database.model
-    prompts = follow_along_prompts(60, 3)
+    prompts = follow_along_prompts(60, 3, balanced=False)  # the material this was measured on
     fol = capture_synthetic_follow(head, style, prompts, np.random.default_rng([2, 907]))
     CG, _ = follow_along_CG(model, fol, "truth", np.random.default_rng(0))
     W = shown_weights(CG, prompts)
@@ -226,7 +226,7 @@ def test_the_read_back_atm_shows_what_the_gamer_did(small_enrolment):
     s = small_enrolment
     head, style = s.gamer
     am, gdb = s.cartoon, s.enrolment.database
-    prompts = follow_along_prompts(90, 5)
+    prompts = follow_along_prompts(90, 5, balanced=False)  # the material this was measured on
     fol = capture_synthetic_follow(head, style, prompts, np.random.default_rng([4, 907]))
     CG, _ = follow_along_CG(gdb.model, fol, "truth", np.random.default_rng(0))
     train, test = slice(0, 60), slice(60, None)
@@ -242,3 +242,19 @@ def test_the_read_back_atm_shows_what_the_gamer_did(small_enrolment):
     assert error(read) < error(asked)
     keys_only = fit_player_atm(gdb.C_G, am)
     np.testing.assert_array_equal(fit_player_atm(gdb.C_G, am, relabel=False).A0, keys_only.A0)
+
+
+def test_the_follow_along_shows_every_unit_several_times():
+    """Its units are dealt in shuffled rounds: 8 s show every unit, the mouth's included; the independent
+    draws of before (balanced=False) stay reachable and left units out."""
+    from enroll.enrolment import FOLLOW_FPS, FOLLOW_HOLD_S, FOLLOW_STREAM, FOLLOW_TRANSITION_S, EnrolSettings
+
+    assert EnrolSettings().follow_balanced
+    for seed in range(4):
+        counts = (follow_along_prompts(200, seed) > 0.1).sum(axis=0)
+        assert counts.min() >= 5, (seed, counts)
+    old = follow_along_prompts(200, 0, balanced=False)
+    np.testing.assert_array_equal(old, expression_trajectory(
+        200, np.random.default_rng([FOLLOW_STREAM, 0]), fps=FOLLOW_FPS, units=ACTION_UNITS,
+        hold_s=FOLLOW_HOLD_S, transition_s=FOLLOW_TRANSITION_S))
+    assert (old > 0.1).sum(axis=0)[ACTION_UNITS.index("lip_pucker")] == 0

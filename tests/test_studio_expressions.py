@@ -95,3 +95,45 @@ def test_one_sided_units_appended_and_trajectories_unchanged():
     asym = asymmetric_expressions()
     assert set(asym) == {f"{e}_{s}" for e in ("wink", "half_smile", "brow_raise") for s in ("left", "right")}
     assert all(np.count_nonzero(w) == 1 for w in asym.values())
+
+
+def test_balanced_trajectory_deals_every_unit_in_turn():
+    """Dealt in shuffled rounds, a short trajectory shows every unit several times; drawn independently,
+    some units are missing from it. The default stays the independent draws, bit for bit."""
+    import hashlib
+
+    kw = dict(fps=25.0, units=ACTION_UNITS, hold_s=(0.08, 0.3), transition_s=(0.16, 0.32))
+    least = {True: [], False: []}
+    for seed in range(6):
+        for balanced in (True, False):
+            a = expression_trajectory(200, np.random.default_rng(seed), balanced=balanced, **kw)
+            assert a.shape == (200, N_AUS) and np.all((a >= 0) & (a <= 1))
+            least[balanced].append(int((a > 0.1).sum(axis=0).min()))
+        first = expression_trajectory(200, np.random.default_rng(seed), balanced=True, **kw)
+        again = expression_trajectory(200, np.random.default_rng(seed), balanced=True, **kw)
+        np.testing.assert_array_equal(first, again)  # seeded
+        long = expression_trajectory(400, np.random.default_rng(seed), balanced=True, **kw)
+        assert (long > 0.1).sum(axis=0).min() >= 5, seed  # two rounds: every unit, several frames each
+    # 8 s: independent draws leave a unit out in most trajectories, dealt ones rarely
+    assert sum(x == 0 for x in least[False]) >= 3 and sum(x == 0 for x in least[True]) <= 1, least
+    assert np.mean(least[True]) > 2 * np.mean(least[False]), least
+    a = expression_trajectory(40, np.random.default_rng(0), balanced=False)
+    digest = hashlib.sha256(np.ascontiguousarray(a[:, :N_TRAJECTORY_AUS]).tobytes()).hexdigest()
+    assert digest == "307fec0a733754352ca4ee9c770851f83fb2a6b869cb378c093550d3ad6fa5fe"
+
+
+def test_the_deck_deals_each_unit_once_a_round_and_no_conflicts():
+    from facecast.studio.expressions import CONFLICTS, Deck
+
+    pool = np.arange(N_AUS)
+    deck = Deck(np.random.default_rng(3), pool)
+    first = [deck.deal(1)[0] for _ in range(N_AUS)]
+    assert sorted(first) == list(range(N_AUS))
+    for _ in range(50):
+        picks = [ACTION_UNITS[i] for i in deck.deal(4)]
+        assert len(set(picks)) == 4
+        assert not any(x in picks and y in picks for x, y in CONFLICTS)
+    # a pool that cannot give k conflict-free units gives fewer instead of looping
+    names = ("mouth_left", "mouth_right", "lip_pucker", "lip_stretch")
+    small = np.array([ACTION_UNITS.index(u) for u in names])
+    assert 1 <= len(Deck(np.random.default_rng(0), small).deal(4)) < 4

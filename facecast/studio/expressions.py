@@ -67,7 +67,7 @@ N_TRAJECTORY_AUS = 17
 _INDEX = {name: i for i, name in enumerate(ACTION_UNITS)}
 
 # Pairs that pull the same tissue in opposite directions; random combinations avoid mixing them.
-_CONFLICTS = (
+CONFLICTS = (
     ("mouth_left", "mouth_right"),
     ("lip_pucker", "lip_stretch"),
     ("lip_pucker", "lip_corner_pull_left"),
@@ -147,13 +147,40 @@ def asymmetric_expressions() -> dict[str, np.ndarray]:
 
 def _conflict_free(names: list[str]) -> bool:
     s = set(names)
-    return not any(a in s and b in s for a, b in _CONFLICTS)
+    return not any(a in s and b in s for a, b in CONFLICTS)
 
 
-def _random_target(rng: np.random.Generator, named: list[np.ndarray], units: np.ndarray) -> np.ndarray:
+class Deck:
+    """The units in shuffled rounds: each round deals every unit of the pool once, so that over a
+    trajectory every unit comes up about equally often (independent draws leave some units out of a
+    short trajectory altogether)."""
+
+    def __init__(self, rng: np.random.Generator, units: np.ndarray):
+        self.rng, self.units, self.order = rng, units, []
+
+    def deal(self, k: int) -> list[int]:
+        """k different, conflict-free units from the front of the deck (fewer where the pool cannot give
+        k); a unit that does not fit the ones already dealt stays in front for the next keyframe."""
+        picks: list[int] = []
+        i, limit = 0, len(self.order) + 2 * self.units.size  # at most two fresh rounds are looked at
+        while len(picks) < k and i < limit:
+            if i >= len(self.order):
+                self.order += [int(u) for u in self.rng.permutation(self.units)]
+            u = self.order[i]
+            if u not in picks and _conflict_free([ACTION_UNITS[j] for j in picks + [u]]):
+                picks.append(u)
+                del self.order[i]
+            else:
+                i += 1
+        return picks
+
+
+def _random_target(rng: np.random.Generator, named: list[np.ndarray], units: np.ndarray,
+                   deck: Deck | None = None) -> np.ndarray:
     """One keyframe: neutral, a single unit, a combination, or a scaled named expression.
 
-    units: (n_units,) int the unit indices singles and combinations draw from."""
+    units: (n_units,) int the unit indices singles and combinations draw from, independently for each
+    keyframe, or dealt by ``deck`` when given."""
     kind = rng.choice(["neutral", "single", "combo", "named"], p=[0.15, 0.3, 0.3, 0.25])
     w = np.zeros(N_AUS)
     if kind == "neutral":
@@ -162,16 +189,20 @@ def _random_target(rng: np.random.Generator, named: list[np.ndarray], units: np.
     def intensity() -> float:
         return float(rng.uniform(0.1, 0.4) if rng.random() < 0.4 else rng.uniform(0.5, 1.0))
     if kind == "single":
-        w[int(units[int(rng.integers(units.size))])] = intensity()
+        value = intensity()  # drawn before the unit, as trajectories made before decks did
+        w[deck.deal(1)[0] if deck is not None else int(units[int(rng.integers(units.size))])] = value
         return w
     if kind == "named":
         base = named[int(rng.integers(1, len(named)))]  # skip neutral
         return np.clip(base * rng.uniform(0.35, 1.0), 0.0, 1.0)
-    for _ in range(20):
-        k = int(rng.integers(2, 5))
-        picks = list(units[rng.choice(units.size, size=k, replace=False)])
-        if _conflict_free([ACTION_UNITS[i] for i in picks]):
-            break
+    if deck is not None:
+        picks = deck.deal(int(rng.integers(2, 5)))
+    else:
+        for _ in range(20):
+            k = int(rng.integers(2, 5))
+            picks = list(units[rng.choice(units.size, size=k, replace=False)])
+            if _conflict_free([ACTION_UNITS[i] for i in picks]):
+                break
     for i in picks:
         w[int(i)] = intensity()
     return w
@@ -186,7 +217,7 @@ def expression_trajectory(n_frames: int, rng: np.random.Generator, fps: float = 
                           hold_s: tuple[float, float] = (0.1, 1.2),
                           transition_s: tuple[float, float] = (0.25, 0.9),
                           blink_rate_hz: float = 0.25,
-                          units: tuple[str, ...] | None = None) -> np.ndarray:
+                          units: tuple[str, ...] | None = None, balanced: bool = False) -> np.ndarray:
     """A smooth, seeded sequence of expressions: (n_frames, n_aus) float64 in [0, 1].
 
     Keyframes (neutral, single units, combinations, scaled named expressions, at subtle and extreme
@@ -195,7 +226,9 @@ def expression_trajectory(n_frames: int, rng: np.random.Generator, fps: float = 
     units: the action units single-unit and combined keyframes draw from, and then the one-sided
     expressions (:func:`asymmetric_expressions`) join the named ones; None: the first
     :data:`N_TRAJECTORY_AUS` units and the named expressions only (the trajectories made before the
-    one-sided brow units existed, bit for bit).
+    one-sided brow units existed, bit for bit). balanced: single-unit and combined keyframes take their
+    units from shuffled rounds of the pool (every unit once a round) instead of independent draws, so
+    that a short trajectory still shows every unit several times; False keeps the trajectories as before.
     """
     n_frames = int(n_frames)
     if n_frames < 1:
@@ -213,11 +246,12 @@ def expression_trajectory(n_frames: int, rng: np.random.Generator, fps: float = 
         if pool.size < 4:
             raise UsageError(f"a trajectory needs at least 4 action units to draw from, got {len(pool)}")
         named += list(asymmetric_expressions().values())
+    deck = Deck(rng, pool) if balanced else None
     out = np.zeros((n_frames, N_AUS))
     cur = np.zeros(N_AUS)
     f = 0
     while f < n_frames:
-        target = _random_target(rng, named, pool)
+        target = _random_target(rng, named, pool, deck)
         n_tr = max(1, int(round(rng.uniform(*transition_s) * fps)))
         n_hold = int(round(rng.uniform(*hold_s) * fps))
         t = _ease(np.arange(1, n_tr + 1) / n_tr)[:, None]
