@@ -304,6 +304,16 @@ def _frame(seq: int, capture_time: float, pose: np.ndarray, appearance: np.ndarr
     return frame
 
 
+def _detached(exc: ProtocolError) -> ProtocolError:
+    """``exc`` without its traceback and the exception it was raised from: a kept error would
+    otherwise keep the decoder's frames alive (each with msgpack's ~20 KB read buffer), so that a
+    step of a few thousand rejected frames held tens of megabytes until it ended."""
+    exc.__traceback__ = None
+    exc.__context__ = None
+    exc.__cause__ = None
+    return exc
+
+
 def decode_frames(payloads: Sequence[object], ranges: Sequence[Ranges]
                   ) -> list[Frame | ProtocolError]:
     """Decode many frames at once, payload i with ranges[i]: for each, the Frame that
@@ -322,7 +332,7 @@ def decode_frames(payloads: Sequence[object], ranges: Sequence[Ranges]
             try:
                 out[i] = decode_frame(payload, r)
             except ProtocolError as exc:
-                out[i] = exc
+                out[i] = _detached(exc)
             continue
         fast.append((i, head, _dequant(r), data[len(data) - r.n_bytes:]))
     if fast:

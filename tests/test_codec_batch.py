@@ -94,3 +94,25 @@ def test_decode_frames_needs_one_ranges_per_payload():
     assert decode_frames([], []) == []
     with pytest.raises(ValueError):
         decode_frames([b"x"], [])
+
+
+def test_the_errors_of_a_batch_keep_nothing_of_the_decoder_alive():
+    """A step of a few thousand rejected frames must not hold each decoder's buffers until it ends:
+    the errors come back without a traceback or the exception they were raised from."""
+    import tracemalloc
+
+    rng = np.random.default_rng(5)
+    r = ranges_of(rng, 12)
+    good = encode_frame(frame_of(rng, 12, 1), r)
+    bad = [good[:-3], b"\xc1" + good[1:], good + b"\x00"]  # truncated, not msgpack, trailing bytes
+    payloads = [bad[i % 3] for i in range(3000)]
+    tracemalloc.start()
+    try:
+        out = decode_frames(payloads, [r] * len(payloads))
+        kept, _ = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert all(isinstance(e, ProtocolError) for e in out)
+    assert {e.reason for e in out} >= {"truncated", "trailing"}
+    assert all(e.__traceback__ is None and e.__context__ is None for e in out)
+    assert kept < 4 * 2**20, kept  # with the decoders' frames kept: ~20 KB each, 60 MB
