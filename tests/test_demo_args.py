@@ -36,8 +36,11 @@ def test_gamer_folder_goes_to_the_analyzer(tmp_path):
     budget = demo.analyzer_arguments("tcp/127.0.0.1:1", tmp_path, tmp_path, 10, 25.0, 3, budget=300)
     assert parser.parse_args(budget[1:]).budget == 300
     from services.analyzer.main import tracker_settings
+    from services.analyzer.service import TrackerSettings
 
-    assert tracker_settings(parser.parse_args(budget[1:])).restart_max_age == 0.1
+    # one frame interval at 25 fps: a first frame published later holds the playout delay up
+    default_age = TrackerSettings().restart_max_age
+    assert tracker_settings(parser.parse_args(budget[1:])).restart_max_age == default_age == 0.04
     late = tracker_settings(parser.parse_args(plain[1:] + ["--publish-restarts"]))
     assert late.restart_max_age is None and late.budget_warps is None
 

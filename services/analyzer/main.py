@@ -125,7 +125,7 @@ def analyzer(parser):
                              "sooner and less accurately)")
     parser.add_argument("--publish-restarts", action="store_true",
                         help="publish the result of every fit from scratch (first frame, lost "
-                             "track), late as it is (default: one whose frame is over 100 ms old "
+                             "track), late as it is (default: one whose frame is over 40 ms old "
                              "when it ends seeds the tracked fit of the newest frame instead)")
     parser.add_argument("--paper-tracker", action="store_true",
                         help="track as the paper does (the MOO -> SOO switch, a lost track's next frame "

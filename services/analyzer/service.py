@@ -45,6 +45,8 @@ class TrackerSettings:
     restart_max_age: a result fitted from scratch (the first frame, a re-initialisation) whose
     frame is older than this (s) when its fit ends is not published; it seeds the tracked fit of
     the newest frame, which is (:func:`services.analyzer.loop.run_loop`; None: publish it, late).
+    One frame interval at 25 fps: a first frame published 60-99 ms late (as it was at 0.1 s once the
+    start got faster) keeps the renderer's adaptive playout delay doubled for a whole stream.
 
     paper_tracker: track as the paper does (facecast.fit.tracker.TrackSettings' defaults: the MOO -> SOO
     switch, a lost track's next frame fitted from scratch, competing fits chosen by the error) instead of
@@ -58,7 +60,7 @@ class TrackerSettings:
     mode: str = "moaam"
     depth: bool = True
     budget_warps: int | None = None
-    restart_max_age: float | None = 0.1
+    restart_max_age: float | None = 0.04
     paper_tracker: bool = False
 
 
