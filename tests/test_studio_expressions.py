@@ -133,7 +133,9 @@ def test_the_deck_deals_each_unit_once_a_round_and_no_conflicts():
         picks = [ACTION_UNITS[i] for i in deck.deal(4)]
         assert len(set(picks)) == 4
         assert not any(x in picks and y in picks for x, y in CONFLICTS)
-    # a pool that cannot give k conflict-free units gives fewer instead of looping
+    # a pool that cannot give k conflict-free units gives fewer instead of looping: two conflicting
+    # pairs give one unit of each pair
     names = ("mouth_left", "mouth_right", "lip_pucker", "lip_stretch")
     small = np.array([ACTION_UNITS.index(u) for u in names])
-    assert 1 <= len(Deck(np.random.default_rng(0), small).deal(4)) < 4
+    dealt = [ACTION_UNITS[i] for i in Deck(np.random.default_rng(0), small).deal(4)]
+    assert len(dealt) == 2 and not any(x in dealt and y in dealt for x, y in CONFLICTS)
